@@ -1,0 +1,1 @@
+"""hosm_ros: higher-order sliding mode control of an electropneumatic actuator on ROS 2."""

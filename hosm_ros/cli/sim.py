@@ -1,0 +1,166 @@
+"""``hosm-sim``: the sampled closed loop off-line, with the paper's metrics.
+
+Examples
+--------
+::
+
+    hosm-sim --mode siso                      # Figure 2 task, 32 kg, noise on
+    hosm-sim --mode siso --mass 17 --json     # the paper's robustness case
+    hosm-sim --mode mimo --plot mimo.png      # Figures 6-7
+    hosm-sim --gains paper --force            # the paper's own tuning
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import replace
+
+from ..core.closedloop import simulate
+from ..core.control import ACCELERATION_SOURCES, ControllerParams
+from ..core.errors import HosmError
+from ..core.gains import load_gain_table
+from ..core.plant import PlantParams
+from ..core.trajectory import Trajectory, TrajectoryParams
+from ..paths import config_file
+
+__all__ = ["main", "build_parser", "setup_from_args", "format_table", "PAPER"]
+
+# The paper's bench figures (sections 4.2 and 5.2), for the side-by-side table.
+PAPER = {
+    ("siso", 32.0): {"max_error_m": 1.38e-3, "rest_mean_error_m": 60e-6},
+    ("siso", 17.0): {"max_error_m": 2.7e-3, "rest_max_error_m": 106e-6},
+    ("mimo", 32.0): {
+        "max_error_m": 1.84e-3,
+        "rest_mean_error_m": 60e-6,
+        "pressure_error_mean_pa": 3e3,
+        "pressure_error_max_pa": 6e3,
+    },
+}
+
+ROWS = (
+    ("max_error_m", "max |position error|", 1e3, "mm"),
+    ("rest_mean_error_m", "mean |error| at rest", 1e6, "um"),
+    ("rest_max_error_m", "max |error| at rest", 1e6, "um"),
+    ("pressure_error_mean_pa", "mean |p_P error|", 1e-5, "bar"),
+    ("pressure_error_max_pa", "max |p_P error|", 1e-5, "bar"),
+    ("chattering_v", "chattering mean |du|", 1.0, "V"),
+    ("saturated_fraction", "samples saturated", 100.0, "%"),
+    ("air_kg", "air from supply", 1e3, "g"),
+)
+
+
+def gains_path(name: str) -> str:
+    """A gain table by preset name (``default``, ``paper``) or path."""
+    if name.endswith(".csv"):
+        return str(config_file(name))
+    return str(config_file(f"gains_{name}.csv"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hosm-sim", description=__doc__.split("\n")[0])
+    ap.add_argument("--mode", choices=("siso", "mimo"), default="siso", help="controller, eqs 31-32 or 34-42")
+    ap.add_argument("--mass", type=float, default=32.0, help="moving mass, kg (Table 1: 17-47)")
+    ap.add_argument("--friction", type=float, default=1.0, help="dry friction multiplier (Table 1: 0.1-1.9)")
+    ap.add_argument("--viscous", type=float, default=1.0, help="viscous friction multiplier (Table 1: 0.8-1.2)")
+    ap.add_argument("--phi", type=float, default=1.0, help="phi(p) multiplier of the true flow (Table 1: 0.8-1.2)")
+    ap.add_argument("--psi", type=float, default=1.0, help="psi(p, u) multiplier of the true flow (Table 1: 0.85-1.15)")
+    ap.add_argument("--noise", choices=("on", "off"), default="on", help="sensor noise")
+    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    ap.add_argument("--duration", type=float, default=None, help="s, default one Figure 2 cycle")
+    ap.add_argument("--gains", default="default", help="gain table: preset name or CSV path")
+    ap.add_argument("--force", action="store_true", help="accept a gain table the sampled loop cannot hold")
+    ap.add_argument("--alpha", type=float, default=None, help="m/s^3, SISO switching gain (default 520)")
+    ap.add_argument("--alpha1", type=float, default=None, help="m/s^3, MIMO position gain (default 150)")
+    ap.add_argument("--alpha2", type=float, default=None, help="Pa/s, MIMO pressure gain (default 4e5)")
+    ap.add_argument("--acceleration", choices=ACCELERATION_SOURCES, default="derivative", help="sigma_ddot source")
+    ap.add_argument("--valve-bandwidth", type=float, default=None, help="Hz, valve lag; 0 = none (the paper's model)")
+    ap.add_argument("--plot", metavar="FILE", help="write the paper's figures to a PNG")
+    ap.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    return ap
+
+
+def setup_from_args(args: argparse.Namespace):
+    """Plant, controller and trajectory parameters from parsed arguments."""
+    plant = PlantParams(
+        mass_factor=args.mass / PlantParams.mass_nominal,
+        dry_friction_factor=args.friction,
+        viscous_factor=args.viscous,
+        phi_factor=args.phi,
+        psi_factor=args.psi,
+        noise=args.noise == "on",
+        seed=args.seed,
+    )
+    if args.valve_bandwidth is not None:
+        plant = replace(plant, valve_bandwidth=args.valve_bandwidth)
+    ctrl = ControllerParams(mode=args.mode, acceleration_source=args.acceleration, force_table=args.force)
+    for name, value in (("alpha", args.alpha), ("alpha_1", args.alpha1), ("alpha_2", args.alpha2)):
+        if value is not None:
+            ctrl = replace(ctrl, **{name: value})
+    return plant, ctrl, TrajectoryParams()
+
+
+def format_table(columns: list[tuple[str, dict]], paper: dict | None = None) -> str:
+    """Metrics side by side: one column per run (name, metrics dict), plus the paper's."""
+    heads = [name for name, _ in columns] + (["paper (bench)"] if paper is not None else [])
+    width = max(14, *(len(h) + 2 for h in heads))
+    lines = ["{:<26}".format("") + "".join(f"{h:>{width}}" for h in heads)]
+    for key, label, scale, unit in ROWS:
+        cells = []
+        for _, m in columns:
+            v = m.get(key, float("nan"))
+            cells.append("-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.3g}")
+        if paper is not None:
+            v = paper.get(key)
+            cells.append("-" if v is None else f"{v * scale:.3g}")
+        lines.append(f"{label + ' (' + unit + ')':<26}" + "".join(f"{c:>{width}}" for c in cells))
+    flags = ["yes" if m.get("within_limits") else "NO" for _, m in columns]
+    lines.append(f"{'within limits':<26}" + "".join(f"{c:>{width}}" for c in flags))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        plant, ctrl, traj_params = setup_from_args(args)
+        table = load_gain_table(gains_path(args.gains))
+        traj = Trajectory(traj_params)
+        result = simulate(plant, ctrl, table, traj, duration=args.duration)
+    except HosmError as exc:
+        print(f"hosm-sim: error: {exc}", file=sys.stderr)
+        return 2
+    if result.warning:
+        print(f"hosm-sim: warning: {result.warning}", file=sys.stderr)
+    metrics = result.metrics.to_dict()
+    settings = {
+        "mode": args.mode,
+        "mass_kg": args.mass,
+        "friction": args.friction,
+        "viscous": args.viscous,
+        "phi": args.phi,
+        "psi": args.psi,
+        "noise": args.noise,
+        "seed": args.seed,
+        "gains": args.gains,
+        "epsilon_s": table.epsilon,
+        "t_F_s": table.t_F,
+    }
+    if args.plot:
+        from ..plotting import plot_run
+
+        plot_run(result.signals, args.plot, title=f"hosm-sim {args.mode}, {args.mass:g} kg, gains {args.gains}")
+    if args.json:
+        print(json.dumps({**metrics, "settings": settings}, allow_nan=True))
+    else:
+        print(
+            f"hosm-sim: {args.mode.upper()}, {args.mass:g} kg, gains '{args.gains}' "
+            f"(t_F={table.t_F:g} s, epsilon={table.epsilon:g} s), noise {args.noise}, seed {args.seed}"
+        )
+        print(format_table([("simulated", metrics)], PAPER.get((args.mode, args.mass), {})))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

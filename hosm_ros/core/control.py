@@ -1,0 +1,287 @@
+"""The higher-order sliding mode control laws of Laghrouche et al. (2006).
+
+This module is the one place where the control law lives:
+
+* SISO, section 4: 3rd-order sliding mode on the position error, eqs (31)-(32),
+  with :math:`u_P = -u_N = \\bar u`.
+* MIMO, section 5: 3-1 sliding mode on position and chamber-P pressure,
+  eqs (34)-(42).
+
+Both use the three-step algorithm of section 3 (reach :math:`S_0` with
+:math:`\\lambda_0`; follow :math:`\\lambda(\\tau)` over
+:math:`[t_0, t_0 + t_F - \\epsilon]`; keep :math:`\\lambda(t_F - \\epsilon)`
+afterwards), the equivalent control from the nominal model
+(:mod:`hosm_ros.core.nominal`) and saturation at :math:`\\pm u_{max}`.
+
+Derivation of :math:`\\beta_0, \\gamma_0` (eq (31)), done here from model (1)
+rather than copied, because the printed formula's signs do not survive
+:math:`u_N = -u_P`. With nominal chamber drifts
+
+.. math::
+
+    \\dot p_{P,0} = \\frac{krT\\varphi(p_P) - kS_P p_P v}{V_P},\\quad
+    \\dot p_{N,0} = \\frac{krT\\varphi(p_N) + kS_N p_N v}{V_N},
+
+and :math:`a_0 = (S_P p_P - S_N p_N - b v - F_{ext})/M`, differentiating
+:math:`\\dot v` once more gives
+
+.. math::
+
+    \\sigma^{(3)} = \\underbrace{\\frac{S_P \\dot p_{P,0} - S_N \\dot p_{N,0}}{M}
+        - \\frac{b}{M} a_0 - y_{ref}^{(3)}}_{\\beta_0}
+      + \\underbrace{\\frac{S_P krT\\psi(p_P, \\cdot)}{M V_P}}_{\\gamma_{11}} u_P
+      \\underbrace{- \\frac{S_N krT\\psi(p_N, \\cdot)}{M V_N}}_{\\gamma_{12}} u_N .
+
+With :math:`u_N = -\\bar u` the N-chamber term changes sign and *adds*:
+:math:`\\gamma_0 = \\frac{krT}{M}\\left[\\frac{S_P\\psi(p_P, s)}{V_P}
++ \\frac{S_N\\psi(p_N, -s)}{V_N}\\right] > 0`, ``s = sign(u_bar)``.
+Since :math:`\\psi` depends on the sign of the input it multiplies, the input
+is solved for each sign: the numerator's sign fixes the input's sign because
+every :math:`\\psi > 0`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .errors import ParameterError, check_positive
+from .gains import GainTable, check_sampling
+from .nominal import NominalModel
+
+__all__ = [
+    "ControllerParams",
+    "ControlOutput",
+    "SlidingModeController",
+    "ACCELERATION_SOURCES",
+    "PHASE_REACHING",
+    "PHASE_CONVERGING",
+    "PHASE_HOLDING",
+    "PHASE_FAULT",
+]
+
+# Algorithm steps of section 3 (same numbers as ControllerStatus.msg).
+PHASE_REACHING = 0  # (i): S0 = Z2 + lambda_0 Z1, until it changes sign
+PHASE_CONVERGING = 1  # (ii): lambda(tau), tau in [0, t_F - epsilon]
+PHASE_HOLDING = 2  # (iii): lambda(t_F - epsilon)
+PHASE_FAULT = 3  # no valid input; the caller publishes the safe command
+
+# Where sigma_ddot's acceleration comes from.
+ACCELERATION_SOURCES = ("derivative", "filtered", "truth")
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Tuning of the controller (section 4.2 and 5.2 of the paper), SI units."""
+
+    mode: str = "siso"  # "siso" (eqs 31-32) or "mimo" (eqs 34-42)
+    alpha: float = 520.0  # m/s^3, SISO switching gain, eq (32)
+    alpha_1: float = 150.0  # m/s^3, MIMO position gain, eq (41)
+    alpha_2: float = 4.0e5  # Pa/s, MIMO pressure gain, eq (41)
+    sampling_period: float = 1.0e-3  # s
+    u_max: float = 10.0  # V
+    acceleration_source: str = "derivative"  # one of ACCELERATION_SOURCES
+    acceleration_cutoff: float = 200.0  # Hz, first-order filter for "filtered"
+    disturbance_ratio: float = 0.5  # design margin of the sampled-relay test
+    force_table: bool = False  # accept a table the sampled loop cannot hold
+
+    def __post_init__(self):
+        if self.mode not in ("siso", "mimo"):
+            raise ParameterError("mode", f"must be 'siso' or 'mimo', got {self.mode!r}")
+        if self.acceleration_source not in ACCELERATION_SOURCES:
+            raise ParameterError(
+                "acceleration_source", f"must be one of {ACCELERATION_SOURCES}, got {self.acceleration_source!r}"
+            )
+        for name in ("alpha", "alpha_1", "alpha_2", "sampling_period", "u_max", "acceleration_cutoff"):
+            check_positive(name, getattr(self, name))
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """One control decision and what led to it (the ControllerStatus fields)."""
+
+    u_p: float  # V, saturated
+    u_n: float  # V, saturated
+    u_p_unsaturated: float  # V
+    u_n_unsaturated: float  # V
+    saturated: bool
+    phase: int
+    tau: float  # s
+    sigma: float  # m
+    sigma_dot: float  # m/s
+    sigma_ddot: float  # m/s^2
+    lambda_1: float  # 1/s^2
+    lambda_2: float  # 1/s
+    surface: float  # m/s^2
+    sigma_2: float  # Pa
+
+
+def _sign(x: float) -> float:
+    return 1.0 if x >= 0.0 else -1.0
+
+
+class SlidingModeController:
+    """The controller core: :meth:`update` once per state sample.
+
+    Parameters
+    ----------
+    params : ControllerParams
+    model : NominalModel
+        The nominal plant, eqs (2)-(4).
+    table : GainTable
+        Switching-surface gains of order 3 (eqs 14-22).
+
+    Raises
+    ------
+    ParameterError
+        If the table is not of order 3, or if the sampled loop cannot hold it
+        at ``params.sampling_period`` (unless ``params.force_table``).
+    """
+
+    def __init__(self, params: ControllerParams, model: NominalModel, table: GainTable):
+        if table.order != 3:
+            raise ParameterError("gain_table", f"must be of order 3 (relative degree of position), got {table.order}")
+        self.warning = check_sampling(
+            table, params.sampling_period, disturbance_ratio=params.disturbance_ratio, force=params.force_table
+        )
+        self.params = params
+        self.model = model
+        self.table = table
+        self._alpha = params.alpha if params.mode == "siso" else params.alpha_1
+        dt = params.sampling_period
+        wc = 2.0 * math.pi * params.acceleration_cutoff
+        self._filter_gain = wc * dt / (1.0 + wc * dt)  # backward-Euler first-order low-pass
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to step (i) of the algorithm, forgetting the acceleration estimate."""
+        self.phase = PHASE_REACHING
+        self.t0 = 0.0
+        self._last_s0 = None
+        self._last_velocity = None
+        self._last_t = 0.0
+        self._accel = 0.0
+
+    # -------------------------------------------------------------------------
+    def _acceleration(self, t: float, velocity: float, truth: float | None) -> float:
+        """m/s^2: the acceleration sigma_ddot needs, from the configured source."""
+        src = self.params.acceleration_source
+        if src == "truth":
+            if truth is None:
+                raise ParameterError("acceleration_source", "'truth' needs a simulator's true acceleration")
+            return truth
+        # Numerical derivative of the measured velocity, as on the bench; over
+        # the actual interval, so a missed sample does not double the estimate.
+        if self._last_velocity is None or not t > self._last_t:
+            raw = 0.0
+        else:
+            raw = (velocity - self._last_velocity) / (t - self._last_t)
+        self._last_velocity = velocity
+        self._last_t = t
+        if src == "derivative":
+            self._accel = raw
+        else:
+            self._accel += self._filter_gain * (raw - self._accel)
+        return self._accel
+
+    def _gains(self, t: float, sigma: float, sigma_dot: float, sigma_ddot: float) -> tuple[float, float, float]:
+        """The algorithm of section 3: returns (tau, lambda_1, lambda_2)."""
+        table = self.table
+        if self.phase == PHASE_REACHING:
+            l1, l2 = table.lambda_0
+            s0 = sigma_ddot + l1 * sigma + l2 * sigma_dot  # S0 = Z2 + lambda_0 Z1
+            if self._last_s0 is not None and (s0 == 0.0 or (s0 > 0.0) != (self._last_s0 > 0.0)):
+                self.phase = PHASE_CONVERGING  # S0 reached: t = t0, step (ii)
+                self.t0 = t
+            else:
+                self._last_s0 = s0
+                return 0.0, float(l1), float(l2)
+        if self.phase == PHASE_CONVERGING:
+            tau = t - self.t0
+            if tau < table.tau_end:
+                l1, l2 = table.at(tau)
+                return tau, float(l1), float(l2)
+            self.phase = PHASE_HOLDING  # step (iii)
+        l1, l2 = table.lambda_F_eps
+        return t - self.t0, float(l1), float(l2)
+
+    def update(self, t: float, measurement, reference) -> ControlOutput:
+        """Compute the two valve voltages for one state sample.
+
+        Parameters
+        ----------
+        t : float
+            s, the sample instant (the algorithm's clock).
+        measurement : object
+            With ``position`` (m), ``velocity`` (m/s), ``pressure_p``,
+            ``pressure_n`` (Pa) and optionally ``acceleration`` (m/s^2, truth).
+        reference : object
+            With ``position``, ``velocity``, ``acceleration``, ``jerk``
+            (m, m/s, m/s^2, m/s^3), ``pressure_p`` (Pa), ``pressure_p_rate`` (Pa/s),
+            for the instant ``t``.
+        """
+        m = self.model
+        p = self.params
+        y, v = measurement.position, measurement.velocity
+        pp, pn = measurement.pressure_p, measurement.pressure_n
+        a = self._acceleration(t, v, getattr(measurement, "acceleration", None))
+        # Sliding variable and its derivatives, eq (6) / (33): Z1 = [sigma, sigma_dot], Z2 = sigma_ddot.
+        sigma = y - reference.position
+        sigma_dot = v - reference.velocity
+        sigma_ddot = a - reference.acceleration
+        tau, l1, l2 = self._gains(t, sigma, sigma_dot, sigma_ddot)
+        surface = sigma_ddot + l1 * sigma + l2 * sigma_dot  # S, eq (22)
+
+        # Nominal drifts, eq (4) with the nominal k_0i of eq (3).
+        krt = m.krt
+        vol_p, vol_n = m.volume_p(y), m.volume_n(y)
+        dpp0 = (krt * m.phi(pp) - m.k * m.area_p * pp * v) / vol_p
+        dpn0 = (krt * m.phi(pn) + m.k * m.area_n * pn * v) / vol_n
+        a0 = (m.area_p * pp - m.area_n * pn - m.viscous * v - m.f_ext) / m.mass
+        beta0 = (m.area_p * dpp0 - m.area_n * dpn0) / m.mass - m.viscous / m.mass * a0 - reference.jerk  # eq (31)
+        # Input gains per chamber (psi > 0 for either sign): g_P = krT psi(p_P)/V_P, g_N likewise.
+        g_p = krt / vol_p
+        g_n = krt / vol_n
+        sp_m = m.area_p / m.mass
+        sn_m = m.area_n / m.mass
+
+        if p.mode == "siso":
+            # eq (32): u_bar = gamma_0^-1 [-beta_0 - alpha sign(S)], u_P = -u_N = u_bar.
+            num = -beta0 - self._alpha * _sign(surface)
+            pos = num >= 0.0
+            gamma0 = sp_m * g_p * m.psi(pp, pos) + sn_m * g_n * m.psi(pn, not pos)
+            u_p = num / gamma0
+            u_n = -u_p
+            sigma_2 = 0.0
+        else:
+            # eq (41): v_2 = -alpha_2 sign(sigma_2); eq (34)-(36) second row:
+            # sigma_2_dot = beta_20 + gamma_21 u_P, beta_20 = dp_P0 - dp_ref.
+            sigma_2 = pp - reference.pressure_p
+            num2 = -p.alpha_2 * _sign(sigma_2) - (dpp0 - reference.pressure_p_rate)
+            gamma21 = g_p * m.psi(pp, num2 >= 0.0)
+            u_p = num2 / gamma21
+            # First row of (36): gamma_11 u_P + gamma_12 u_N = v_1 - beta_10, v_1 = -alpha_1 sign(S_1).
+            gamma11 = sp_m * g_p * m.psi(pp, u_p >= 0.0)
+            num1 = -self._alpha * _sign(surface) - beta0 - gamma11 * u_p
+            # gamma_12 = -S_N krT psi(p_N, sign u_N) / (M V_N) < 0, so sign(u_N) = -sign(num1).
+            gamma12 = -sn_m * g_n * m.psi(pn, num1 <= 0.0)
+            u_n = num1 / gamma12
+        umax = p.u_max
+        sat_p = min(max(u_p, -umax), umax)
+        sat_n = min(max(u_n, -umax), umax)
+        return ControlOutput(
+            u_p=sat_p,
+            u_n=sat_n,
+            u_p_unsaturated=u_p,
+            u_n_unsaturated=u_n,
+            saturated=(sat_p != u_p) or (sat_n != u_n),
+            phase=self.phase,
+            tau=tau,
+            sigma=sigma,
+            sigma_dot=sigma_dot,
+            sigma_ddot=sigma_ddot,
+            lambda_1=l1,
+            lambda_2=l2,
+            surface=surface,
+            sigma_2=sigma_2,
+        )

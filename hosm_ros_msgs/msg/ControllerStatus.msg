@@ -1,0 +1,27 @@
+# What the sliding mode controller saw and decided for one state sample,
+# published on /controller/status beside each ValveCommand.
+
+uint8 MODE_SISO=0          # 3rd-order sliding mode on position, u_n = -u_p (eqs 31-32)
+uint8 MODE_MIMO=1          # 3-1 sliding mode on position and chamber-P pressure (eqs 34-42)
+
+uint8 PHASE_REACHING=0     # algorithm step (i): reach S0 = Z2 + lambda_0 Z1 = 0
+uint8 PHASE_CONVERGING=1   # step (ii): lambda(tau) for tau in [0, t_F - epsilon]
+uint8 PHASE_HOLDING=2      # step (iii): lambda(t_F - epsilon) from then on
+uint8 PHASE_FAULT=3        # no valid state: the safe command is published
+
+std_msgs/Header header     # stamp: copied from the state sample answered
+uint64 sample              # the ActuatorState.sample answered
+uint8 mode                 # one of MODE_*
+uint8 phase                # one of PHASE_*
+float64 tau                # s, time since t0 (start of step ii); 0 while reaching
+float64 sigma              # m, position error sigma_1 = y - y_ref (eq 5)
+float64 sigma_dot          # m/s, its first derivative
+float64 sigma_ddot         # m/s^2, its second derivative
+float64 lambda_1           # 1/s^2, surface gain on sigma
+float64 lambda_2           # 1/s, surface gain on sigma_dot
+float64 surface            # m/s^2, S = sigma_ddot + lambda_1 sigma + lambda_2 sigma_dot (eq 22)
+float64 sigma_2            # Pa, pressure error p_P - p_P_ref (eq 33), 0 in SISO
+float64 u_p_unsaturated    # V, chamber-P input before the +-10 V limit
+float64 u_n_unsaturated    # V, chamber-N input before the +-10 V limit
+bool saturated             # true if either input hit the +-10 V limit
+float64 compute_time       # s, time spent computing this command

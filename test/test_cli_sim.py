@@ -1,0 +1,64 @@
+"""``hosm-sim`` and ``hosm-sweep`` as a user runs them."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hosm_ros.cli import sim, sweep
+
+KEYS = ("max_error_m", "rest_mean_error_m", "rest_max_error_m", "pressure_error_mean_pa",
+        "pressure_error_max_pa", "chattering_v", "saturated_fraction", "air_kg", "within_limits")
+
+
+def test_json_output_has_the_documented_keys_in_si(capsys):
+    assert sim.main(["--mode", "mimo", "--duration", "0.5", "--json", "--seed", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in KEYS:
+        assert key in out
+    assert out["settings"]["mode"] == "mimo" and out["settings"]["seed"] == 3
+    assert 0 <= out["max_error_m"] < 0.01 and 0 < out["pressure_error_max_pa"] < 1e5
+
+
+def test_table_output_names_the_paper_column(capsys):
+    assert sim.main(["--duration", "0.3", "--noise", "off"]) == 0
+    text = capsys.readouterr().out
+    assert "paper (bench)" in text and "max |position error| (mm)" in text and "1.38" in text
+
+
+def test_plot_writes_a_png(tmp_path):
+    png = tmp_path / "run.png"
+    assert sim.main(["--duration", "0.3", "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("argv,name", [(["--mass", "-1"], "mass_factor"), (["--friction", "0"], "dry_friction_factor"),
+                                       (["--alpha", "-5"], "alpha")])
+def test_bad_parameter_exits_2_naming_it(argv, name):
+    proc = subprocess.run([sys.executable, "-m", "hosm_ros.cli.sim", *argv, "--duration", "0.1"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert name in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_paper_table_needs_force(capsys):
+    assert sim.main(["--gains", "paper", "--duration", "0.1"]) == 2
+    assert "sampling_period" in capsys.readouterr().err
+    assert sim.main(["--gains", "paper", "--force", "--duration", "0.1", "--json"]) == 0
+
+
+def test_sweep_corners_and_draws():
+    corners = sweep.table1_corners()
+    assert len(corners) == 32 and len({tuple(sorted(c.items())) for c in corners}) == 32
+    assert min(c["mass_factor"] for c in corners) == 0.5 and max(c["dry_friction_factor"] for c in corners) == 1.9
+    draws = sweep.table1_draws(50, seed=1)
+    assert draws == sweep.table1_draws(50, seed=1) and draws != sweep.table1_draws(50, seed=2)
+    for d in draws:
+        assert 0.5 <= d["mass_factor"] <= 1.5 and 0.85 <= d["psi_factor"] <= 1.15
+
+
+def test_sweep_runs_and_summarizes():
+    summaries, rows = sweep.run_sweep(modes=("siso",), draws=2, corners=False, duration=0.5, jobs=1)
+    assert len(rows) == 2 and summaries[0].runs == 2 and summaries[0].diverged == 0
+    assert "monte carlo" in sweep.format_summary(summaries)

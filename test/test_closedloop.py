@@ -1,0 +1,56 @@
+"""The off-line closed loop against the paper's bench figures (sections 4.2, 5.2).
+
+Sensor noise on, the nominal model's mismatch with the plant's flow law, 1 ms
+sampling, the default gain table: every figure must be at least as good as
+the bench's.
+"""
+
+import pytest
+
+from hosm_ros.cli.sim import gains_path
+from hosm_ros.core.closedloop import simulate
+from hosm_ros.core.control import ControllerParams
+from hosm_ros.core.gains import load_gain_table
+from hosm_ros.core.plant import PlantParams
+from hosm_ros.core.trajectory import Trajectory, TrajectoryParams
+
+
+@pytest.fixture(scope="module")
+def table():
+    return load_gain_table(gains_path("default"))
+
+
+def run(table, mode="siso", **plant):
+    return simulate(PlantParams(**plant), ControllerParams(mode=mode), table, Trajectory(TrajectoryParams())).metrics
+
+
+def test_siso_nominal_mass_beats_the_bench(table):
+    m = run(table)
+    assert m.max_error_m < 1.38e-3
+    assert m.rest_mean_error_m < 60e-6
+    assert m.within_limits and not m.diverged
+
+
+def test_siso_light_mass_beats_the_bench(table):
+    m = run(table, mass_factor=17 / 32)
+    assert m.max_error_m < 2.7e-3
+    assert m.rest_max_error_m < 2.7e-3
+
+
+def test_mimo_nominal_mass_beats_the_bench(table):
+    m = run(table, mode="mimo")
+    assert m.max_error_m < 1.84e-3
+    assert m.pressure_error_max_pa < 0.06e5
+    assert m.within_limits
+
+
+def test_mimo_uses_less_air_than_siso(table):
+    # The paper's motivation for MIMO (section 1, [7, 8]): same move, less energy.
+    assert run(table, mode="mimo").air_kg < run(table).air_kg
+
+
+def test_same_seed_same_run_other_seed_other_run(table):
+    a, b = run(table, seed=5), run(table, seed=5)
+    c = run(table, seed=6)
+    assert repr(a) == repr(b)  # bit for bit (repr: NaN pressure fields compare unequal)
+    assert a.rest_mean_error_m != c.rest_mean_error_m

@@ -1,0 +1,186 @@
+"""The control laws: the three-step algorithm on an ideal triple integrator,
+the derivation of beta_0/gamma_0 against a second implementation, the MIMO
+pressure loop alone, and bounded outputs for any input."""
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hosm_ros.core.control import (
+    PHASE_CONVERGING,
+    PHASE_HOLDING,
+    PHASE_REACHING,
+    ControllerParams,
+    SlidingModeController,
+)
+from hosm_ros.core.errors import ParameterError
+from hosm_ros.core.gains import compute_gain_table
+from hosm_ros.core.nominal import fit_nominal_model
+from hosm_ros.core.plant import Plant, PlantParams
+
+T = 1e-3
+
+
+@dataclass
+class Ref:
+    position: float = 0.0
+    velocity: float = 0.0
+    acceleration: float = 0.0
+    jerk: float = 0.0
+    pressure_p: float = 3e5
+    pressure_p_rate: float = 0.0
+
+
+@dataclass
+class Meas:
+    position: float
+    velocity: float
+    pressure_p: float
+    pressure_n: float
+    acceleration: float | None = None
+
+
+@pytest.fixture(scope="module")
+def model():
+    return fit_nominal_model(PlantParams())
+
+
+@pytest.fixture(scope="module")
+def table():
+    return compute_gain_table(3, np.diag([1.0, 1.0, 7e-3]), t_F=0.1, epsilon=0.03)
+
+
+def sigma3_second_implementation(m, meas, u_p, u_n):
+    """sigma''' of model (1) with the affine flow (2), written out independently.
+
+    d/dt of a = (S_P p_P - S_N p_N - b v - F_ext)/M along (1).
+    """
+    y, v, pp, pn = meas.position, meas.velocity, meas.pressure_p, meas.pressure_n
+    krt = m.k * m.r * m.T
+    vp = m.dead_volume_p + m.area_p * (m.stroke / 2 + y)
+    vn = m.dead_volume_n + m.area_n * (m.stroke / 2 - y)
+    dpp = krt / vp * (m.flow(u_p, pp) - m.area_p / (m.r * m.T) * pp * v)
+    dpn = krt / vn * (m.flow(u_n, pn) + m.area_n / (m.r * m.T) * pn * v)
+    a = (m.area_p * pp - m.area_n * pn - m.viscous * v - m.f_ext) / m.mass
+    return (m.area_p * dpp - m.area_n * dpn - m.viscous * a) / m.mass
+
+
+def test_siso_law_gives_sigma3_equal_minus_alpha_sign_s(model, table):
+    # Eq (32) inverts the nominal model: plugging its output back into an
+    # independent sigma''' must give exactly -alpha sign(S) (+ y_ref''').
+    ctrl = SlidingModeController(ControllerParams(mode="siso", alpha=50.0), model, table)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        meas = Meas(rng.uniform(-0.2, 0.2), rng.uniform(-0.5, 0.5), rng.uniform(2e5, 5e5), rng.uniform(2e5, 5e5), 0.0)
+        ref = Ref(position=meas.position + rng.uniform(-1e-3, 1e-3), jerk=rng.uniform(-10, 10))
+        ctrl.reset()
+        out = ctrl.update(0.0, meas, ref)
+        if out.saturated:
+            continue
+        s3 = sigma3_second_implementation(model, meas, out.u_p, out.u_n) - ref.jerk
+        assert out.u_n == -out.u_p
+        assert s3 == pytest.approx(-50.0 * math.copysign(1.0, out.surface), rel=1e-9, abs=1e-9)
+
+
+def test_mimo_law_decouples_position_and_pressure(model, table):
+    # Eqs (36)-(41): sigma_1''' = -alpha_1 sign(S_1), sigma_2' = -alpha_2 sign(sigma_2).
+    ctrl = SlidingModeController(ControllerParams(mode="mimo", alpha_1=30.0, alpha_2=2e4), model, table)
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(50):
+        meas = Meas(rng.uniform(-0.2, 0.2), rng.uniform(-0.5, 0.5), rng.uniform(2e5, 5e5), rng.uniform(2e5, 5e5), 0.0)
+        ref = Ref(pressure_p=meas.pressure_p + rng.uniform(-1e4, 1e4), pressure_p_rate=rng.uniform(-1e4, 1e4))
+        ctrl.reset()
+        out = ctrl.update(0.0, meas, ref)
+        if out.saturated:
+            continue
+        checked += 1
+        s3 = sigma3_second_implementation(model, meas, out.u_p, out.u_n)
+        assert s3 == pytest.approx(-30.0 * math.copysign(1.0, out.surface), abs=1e-6)
+        vp = model.dead_volume_p + model.area_p * (model.stroke / 2 + meas.position)
+        dpp = model.krt / vp * (model.flow(out.u_p, meas.pressure_p) - model.area_p / (model.r * model.T) * meas.pressure_p * meas.velocity)
+        assert dpp - ref.pressure_p_rate == pytest.approx(-2e4 * math.copysign(1.0, out.sigma_2), rel=1e-6)
+    assert checked > 10
+
+
+def test_three_steps_on_an_ideal_triple_integrator(model, table):
+    # Plant: sigma''' given exactly by the nominal model (a triple integrator
+    # under the equivalent control). S reaches 0 in finite time (step i), then
+    # sigma reaches a small vicinity of 0 by t0 + t_F - epsilon (steps ii-iii).
+    alpha = 200.0
+    ctrl = SlidingModeController(ControllerParams(mode="siso", alpha=alpha, acceleration_source="truth"), model, table)
+    sig = np.array([2e-3, 0.0, 0.0])  # sigma, sigma_dot, sigma_ddot
+    pp, pn = 3e5, 4.3e5
+    phases, t_reach = [], None
+    for k in range(400):
+        meas = Meas(sig[0], sig[1], pp, pn, sig[2])
+        out = ctrl.update(k * T, meas, Ref())
+        phases.append(out.phase)
+        if t_reach is None and out.phase == PHASE_CONVERGING:
+            t_reach = k * T
+        s3 = sigma3_second_implementation(model, meas, out.u_p, out.u_n)
+        h = T  # exact ZOH integration of the chain
+        sig = np.array([sig[0] + sig[1] * h + sig[2] * h * h / 2 + s3 * h**3 / 6,
+                        sig[1] + sig[2] * h + s3 * h * h / 2, sig[2] + s3 * h])
+    assert phases[0] == PHASE_REACHING and phases[-1] == PHASE_HOLDING
+    s0 = table.lambda_0[0] * 2e-3  # |S_0(0)|
+    assert t_reach is not None and t_reach <= s0 / alpha + 2 * T  # reaching time bound of section 3
+    t_end = t_reach + table.tau_end
+    assert phases[int(t_end / T) + 2] == PHASE_HOLDING
+    assert abs(sig[0]) < 2e-3 * 0.01  # 2 mm -> below 20 um after t0 + t_F - epsilon
+
+
+def test_mimo_pressure_loop_alone_tracks_within_the_sampled_band(table):
+    # A very heavy load barely moves: only the pressure loop acts on p_P,
+    # which must follow a 1 bar / 2 Hz sine within alpha_2 T plus noise.
+    params = PlantParams(mass_factor=1000.0, p_p0=3e5)
+    plant = Plant(params)
+    ctrl = SlidingModeController(ControllerParams(mode="mimo"), fit_nominal_model(params), table)
+    errs = []
+    for k in range(1000):
+        meas = plant.measure()
+        t = k * T
+        ref = Ref(position=params.y0, pressure_p=3e5 + 0.5e5 * math.sin(4 * math.pi * t),
+                  pressure_p_rate=0.5e5 * 4 * math.pi * math.cos(4 * math.pi * t))
+        out = ctrl.update(t, meas, ref)
+        plant.step(out.u_p, out.u_n)
+        if t > 0.02:
+            errs.append(abs(plant.x[0] - ref.pressure_p))
+    band = ControllerParams().alpha_2 * T + 4 * params.pressure_noise
+    assert max(errs) < 2 * band  # ~0.05 bar
+    assert np.mean(errs) < band / 2
+
+
+def test_table_of_wrong_order_is_refused(model):
+    t2 = compute_gain_table(2, np.diag([1.0, 0.01]), t_F=0.1, epsilon=0.03)
+    with pytest.raises(ParameterError, match="order"):
+        SlidingModeController(ControllerParams(), model, t2)
+
+
+def test_paper_table_refused_at_1ms_unless_forced(model):
+    paper = compute_gain_table(3, np.diag([1.0, 1.0, 7e-3]), t_F=0.1, epsilon=5e-3)
+    with pytest.raises(ParameterError, match="sampling_period"):
+        SlidingModeController(ControllerParams(), model, paper)
+    ctrl = SlidingModeController(ControllerParams(force_table=True), model, paper)
+    assert ctrl.warning
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    y=st.floats(-0.3, 0.3), v=st.floats(-2, 2), pp=st.floats(0.5e5, 8e5), pn=st.floats(0.5e5, 8e5),
+    a=st.floats(-100, 100), ry=st.floats(-0.25, 0.25), rj=st.floats(-100, 100), rp=st.floats(1e5, 7e5),
+    t=st.floats(0, 1), mode=st.sampled_from(["siso", "mimo"]),
+)
+def test_outputs_finite_and_within_limits(model, table, y, v, pp, pn, a, ry, rj, rp, t, mode):
+    ctrl = SlidingModeController(ControllerParams(mode=mode, acceleration_source="truth"), model, table)
+    ctrl.update(0.0, Meas(y, v, pp, pn, a), Ref(position=ry, jerk=rj, pressure_p=rp))
+    out = ctrl.update(t, Meas(y, v, pp, pn, a), Ref(position=ry, jerk=rj, pressure_p=rp))
+    for u in (out.u_p, out.u_n):
+        assert math.isfinite(u) and -10.0 <= u <= 10.0

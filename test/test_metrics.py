@@ -1,0 +1,51 @@
+"""Metrics against hand-computed values and the trajectory's own rest definition."""
+
+import numpy as np
+import pytest
+
+from hosm_ros.core.metrics import DIVERGENCE_ERROR, compute_metrics, rest_mask
+from hosm_ros.core.trajectory import Trajectory, TrajectoryParams
+
+
+def test_rest_mask_from_reference_equals_the_trajectory_definition():
+    traj = Trajectory(TrajectoryParams())
+    t = np.arange(0, traj.duration, 1e-3)
+    ref = traj.sample_array(t)
+    a, b = rest_mask(t, ref["velocity"], settle=0.2), traj.rest_mask(t, settle=0.2)
+    # Sampled signals place a move's start and end to within one sample: the
+    # two definitions may differ there (start, end + settle), and only there.
+    edges = np.array([e for seg in traj.segments for e in (seg[0], seg[1] + 0.2)])
+    differ = t[a != b]
+    assert differ.size <= edges.size
+    assert np.all(np.min(np.abs(differ[:, None] - edges[None, :]), axis=1) < 1.5e-3)
+    assert a.sum() > 0.5 * t.size
+
+
+def test_metrics_of_known_signals():
+    t = np.arange(6) * 1e-3
+    ref = np.zeros(6)
+    pos = np.array([0.0, 1e-3, -2e-3, 0.0, 0.5e-3, 0.0])
+    rest = np.array([False, False, False, True, True, True])
+    u_p = np.array([0.0, 1.0, -1.0, 10.0, 10.0, 0.0])
+    m = compute_metrics(t, pos, ref, u_p, -u_p, np.abs(u_p) >= 10, rest,
+                        pressure_p=np.full(6, 3e5), pressure_ref=np.full(6, 3.01e5),
+                        air_consumed=np.linspace(0, 5e-3, 6))
+    assert m.max_error_m == pytest.approx(2e-3)
+    assert m.rest_mean_error_m == pytest.approx(0.5e-3 / 3)
+    assert m.rest_max_error_m == pytest.approx(0.5e-3)
+    assert m.chattering_v == pytest.approx((1 + 2 + 11 + 0 + 10) / 5)
+    assert m.saturated_fraction == pytest.approx(2 / 6)
+    assert m.pressure_error_mean_pa == pytest.approx(1e3) and m.pressure_error_max_pa == pytest.approx(1e3)
+    assert m.air_kg == pytest.approx(5e-3)
+    assert m.within_limits and not m.diverged
+
+
+def test_divergence_and_limits_are_flagged():
+    t = np.arange(3) * 1e-3
+    m = compute_metrics(t, np.array([0, 0.3, 0]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, bool),
+                        np.zeros(3, bool))
+    assert not m.within_limits and m.diverged
+    m = compute_metrics(t, np.array([0, 2 * DIVERGENCE_ERROR, 0]), np.zeros(3), np.zeros(3), np.zeros(3),
+                        np.zeros(3, bool), np.zeros(3, bool))
+    assert m.within_limits and m.diverged
+    assert np.isnan(m.rest_mean_error_m) and np.isnan(m.pressure_error_max_pa)

@@ -1,0 +1,121 @@
+"""The plant model against physics: the polytropic law, ISO 6358, friction, validation."""
+
+import math
+
+import pytest
+
+from hosm_ros.core.errors import ParameterError
+from hosm_ros.core.plant import P_N, P_P, POS, VEL, Plant, PlantParams, orifice_flow, valve_flow
+
+
+def closed_valves(**kw):
+    """A plant whose valves pass no air at all: leak 0 and u = 0."""
+    return PlantParams(leak=0.0, noise=False, **kw)
+
+
+def test_closed_chambers_follow_the_polytropic_law():
+    # With q = 0, eq (1) gives p V^k = const in each chamber (mass conservation
+    # under the polytropic law). Start off-balance so the piston oscillates.
+    params = closed_valves(p_p0=5.0e5, y0=-0.05)
+    plant = Plant(params)
+    plant.x[P_N] = 3.0e5
+    inv0 = (plant.x[P_P] * params.volume_p(plant.x[POS]) ** params.k,
+            plant.x[P_N] * params.volume_n(plant.x[POS]) ** params.k)
+    travelled = 0.0
+    for _ in range(500):
+        y_before = plant.x[POS]
+        plant.step(0.0, 0.0)
+        travelled += abs(plant.x[POS] - y_before)
+        inv = (plant.x[P_P] * params.volume_p(plant.x[POS]) ** params.k,
+               plant.x[P_N] * params.volume_n(plant.x[POS]) ** params.k)
+        assert inv[0] == pytest.approx(inv0[0], rel=1e-7)
+        assert inv[1] == pytest.approx(inv0[1], rel=1e-7)
+    assert travelled > 0.02  # the piston really moved (tens of mm)
+
+
+def test_air_spring_force_balance_at_rest():
+    # Reset balances S_P p_P - S_N p_N = F_ext: no acceleration at t = 0.
+    plant = Plant(closed_valves())
+    assert abs(plant.acceleration()) < 1e-9
+
+
+def test_iso6358_flow_matches_the_bench_note():
+    # bench-model.md: C_max = 1.5 dm^3/(s bar) gives 12.5 g/s into 1.5 bar
+    # (choked) and 5.4 g/s into 6.5 bar at +10 V (1 % leak on the exhaust).
+    params = PlantParams(conductance=1.5e-8)
+    q_low, _ = valve_flow(params, 10.0, 1.5e5)
+    q_high, _ = valve_flow(params, 10.0, 6.5e5)
+    assert q_low == pytest.approx(12.5e-3, rel=0.01)
+    assert q_high == pytest.approx(5.4e-3, rel=0.03)
+
+
+def test_orifice_is_choked_below_critical_ratio_and_zero_at_equal_pressure():
+    c, b, T = 1e-8, 0.3, 293.15
+    choked = orifice_flow(c, 7e5, 1e5, b, T)
+    assert choked == pytest.approx(c * 1.185 * 7e5, rel=1e-12)
+    assert orifice_flow(c, 7e5, 2.1e5, b, T) == pytest.approx(choked)  # x = b exactly
+    assert orifice_flow(c, 4e5, 4e5, b, T) == 0.0
+    assert orifice_flow(c, 3e5, 4e5, b, T) == -orifice_flow(c, 4e5, 3e5, b, T)
+
+
+def test_supply_draw_is_accounted_as_air_consumed():
+    params = PlantParams(noise=False, p_p0=2e5)
+    plant = Plant(params)
+    expected = 0.0
+    for _ in range(50):
+        truth = plant.truth()
+        plant.step(5.0, -5.0)
+        expected += truth.supply_mass_flow * params.sampling_period
+    # Rectangle rule vs the integrated flow: within a few percent.
+    assert plant.truth().air_consumed == pytest.approx(expected, rel=0.05)
+    assert plant.truth().air_consumed > 0
+
+
+def test_friction_is_odd_and_bounded():
+    plant = Plant(PlantParams())
+    for v in (1e-4, 1e-3, 0.01, 0.5):
+        visc, dry = plant.friction(v)
+        visc_n, dry_n = plant.friction(-v)
+        assert dry == pytest.approx(-dry_n) and visc == pytest.approx(-visc_n)
+        assert 0 < dry <= plant.params.stiction + 1e-9
+    assert plant.friction(0.0) == (0.0, 0.0)
+    assert plant.friction(1.0)[1] == pytest.approx(plant.params.coulomb, rel=1e-3)
+
+
+def test_end_stop_holds_the_piston_inside_the_stroke():
+    plant = Plant(PlantParams(noise=False))
+    for _ in range(1500):
+        plant.step(10.0, -10.0)
+    assert 0.24 < plant.x[POS] < 0.26
+    assert abs(plant.x[VEL]) < 0.05
+
+
+def test_sensor_noise_is_seeded():
+    a, b = Plant(PlantParams(seed=3)), Plant(PlantParams(seed=3))
+    c = Plant(PlantParams(seed=4))
+    ma, mb, mc = a.measure(), b.measure(), c.measure()
+    assert ma == mb
+    assert ma.pressure_p != mc.pressure_p
+
+
+def test_table1_multipliers_scale_the_true_flow():
+    base = Plant(PlantParams(noise=False))
+    scaled = Plant(PlantParams(noise=False, psi_factor=1.15, phi_factor=0.8))
+    x = base.x
+    q = base.derivatives(x, 3.0, -3.0)
+    q_s = scaled.derivatives(x, 3.0, -3.0)
+    assert q_s[P_P] != q[P_P]
+    # At u = 0 only phi acts: the pressure rate scales by 0.8 at rest.
+    assert scaled.derivatives(x, 0.0, 0.0)[P_P] == pytest.approx(0.8 * base.derivatives(x, 0.0, 0.0)[P_P])
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("mass_nominal", -1.0), ("mass_factor", 0.0), ("conductance", -1e-8), ("p_p0", 8e5),
+     ("substeps", 0), ("stiction_nominal", 10.0), ("sampling_period", float("nan"))],
+)
+def test_bad_parameters_name_themselves(field, value):
+    with pytest.raises(ParameterError) as err:
+        PlantParams(**{field: value})
+    assert err.value.name == field
+    assert field in str(err.value)
