@@ -44,7 +44,10 @@ def test_divergence_and_limits_are_flagged():
     t = np.arange(3) * 1e-3
     m = compute_metrics(t, np.array([0, 0.3, 0]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, bool),
                         np.zeros(3, bool))
-    assert not m.within_limits and m.diverged
+    assert not m.within_limits and m.diverged  # outside the stroke, 0.3 m off
+    m = compute_metrics(t, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, bool),
+                        np.zeros(3, bool), pressure_n=np.array([4e5, 7.2e5, 4e5]))
+    assert not m.within_limits and not m.diverged  # chamber N compressed above supply, tracking fine
     m = compute_metrics(t, np.array([0, 2 * DIVERGENCE_ERROR, 0]), np.zeros(3), np.zeros(3), np.zeros(3),
                         np.zeros(3, bool), np.zeros(3, bool))
     assert m.within_limits and m.diverged

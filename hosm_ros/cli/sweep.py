@@ -67,7 +67,8 @@ class SweepSummary:
     mode: str
     kind: str  # "corners" or "monte carlo"
     runs: int
-    diverged: int
+    diverged: int  # max error above DIVERGENCE_ERROR
+    outside_limits: int  # left the stroke or the [p_exhaust, p_supply] pressure range
     worst_max_error_m: float
     median_max_error_m: float
     worst_rest_error_m: float  # worst rest_max_error_m
@@ -81,6 +82,7 @@ def summarize(mode: str, kind: str, rows: list[dict]) -> SweepSummary:
         kind=kind,
         runs=len(rows),
         diverged=sum(bool(r["diverged"]) for r in rows),
+        outside_limits=sum(not r["within_limits"] for r in rows),
         worst_max_error_m=float(np.max(max_err)),
         median_max_error_m=float(np.median(max_err)),
         worst_rest_error_m=float(np.max([r["rest_max_error_m"] for r in rows])),
@@ -126,13 +128,14 @@ def run_sweep(
 
 
 def format_summary(summaries: list[SweepSummary]) -> str:
-    head = f"{'mode':<6}{'set':<13}{'runs':>6}{'diverged':>10}{'worst max err':>15}{'median max err':>16}"
+    head = f"{'mode':<6}{'set':<13}{'runs':>6}{'diverged':>10}{'off limits':>12}{'worst max err':>15}"
+    head += f"{'median max err':>16}"
     head += f"{'worst rest err':>16}{'worst p err':>13}"
-    lines = [head, f"{'':<6}{'':<13}{'':>6}{'':>10}{'(mm)':>15}{'(mm)':>16}{'(um)':>16}{'(bar)':>13}"]
+    lines = [head, f"{'':<6}{'':<13}{'':>6}{'':>10}{'':>12}{'(mm)':>15}{'(mm)':>16}{'(um)':>16}{'(bar)':>13}"]
     for s in summaries:
         p = "-" if s.mode == "siso" else f"{s.worst_pressure_error_pa / 1e5:.3f}"
         lines.append(
-            f"{s.mode:<6}{s.kind:<13}{s.runs:>6}{s.diverged:>10}{s.worst_max_error_m * 1e3:>15.3f}"
+            f"{s.mode:<6}{s.kind:<13}{s.runs:>6}{s.diverged:>10}{s.outside_limits:>12}{s.worst_max_error_m * 1e3:>15.3f}"
             f"{s.median_max_error_m * 1e3:>16.3f}{s.worst_rest_error_m * 1e6:>16.1f}{p:>13}"
         )
     return "\n".join(lines)

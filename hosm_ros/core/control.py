@@ -76,7 +76,10 @@ class ControllerParams:
 
     mode: str = "siso"  # "siso" (eqs 31-32) or "mimo" (eqs 34-42)
     alpha: float = 520.0  # m/s^3, SISO switching gain, eq (32)
-    alpha_1: float = 150.0  # m/s^3, MIMO position gain, eq (41)
+    # m/s^3, MIMO position gain, eq (41). The paper's bench used 150; with this
+    # simulator's valves, 150 loses the surface at the heavy Table 1 corners
+    # (48 kg, low friction: up to 55 mm error in hosm-sweep), 300 holds them all.
+    alpha_1: float = 300.0
     alpha_2: float = 4.0e5  # Pa/s, MIMO pressure gain, eq (41)
     sampling_period: float = 1.0e-3  # s
     u_max: float = 10.0  # V

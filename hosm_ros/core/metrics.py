@@ -32,7 +32,7 @@ class Metrics:
     saturated_fraction: float  # fraction of samples with an input at the limit
     air_kg: float  # air drawn from the supply (nan when not recorded)
     within_limits: bool  # inside the stroke and the [p_min, p_max] pressure range throughout
-    diverged: bool  # max_error_m > DIVERGENCE_ERROR or not within_limits
+    diverged: bool  # max_error_m > DIVERGENCE_ERROR (or not finite)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -131,5 +131,5 @@ def compute_metrics(
         saturated_fraction=float(np.mean(np.asarray(saturated, bool))) if t.size else 0.0,
         air_kg=air,
         within_limits=within,
-        diverged=(not within) or not (max_err <= DIVERGENCE_ERROR),
+        diverged=not (max_err <= DIVERGENCE_ERROR),
     )
