@@ -48,6 +48,8 @@ setup(
             'controller = hosm_ros.nodes.controller:main',
             'reference = hosm_ros.nodes.reference:main',
             'bag_recorder = hosm_ros.nodes.bag_recorder:main',
+            'hosm-analyze = hosm_ros.cli.analyze:main',
+            'hosm-bag = hosm_ros.cli.bag:main',
         ],
     },
 )

@@ -1,0 +1,634 @@
+"""A recorded run, analysed: the metrics of ``hosm-sim``, loop health and the run's settings.
+
+Used by ``hosm-analyze`` and ``make demo``; no ROS needed (the bag is decoded from the
+schema text stored in it).
+
+Metrics
+    :func:`hosm_ros.core.metrics.compute_metrics` on the per-sample signals of
+    :func:`hosm_ros.bag.reader.signals_from_bag`, with the choices of
+    :func:`hosm_ros.core.closedloop.simulate`: the pressure error only in MIMO, the
+    limits checked on the chamber-N pressure of the ground truth when it was recorded
+    (else the measured one), the air drawn from the supply from ``/plant/truth``.
+    A bag made from a ``simulate`` run gives its numbers exactly.
+    Times are the state stamps relative to the first sample.
+
+Loop health (:class:`LoopHealth`), from the raw records (MCAP ``log_time`` = receive
+time at the recorder, the header stamp = the state's sampling instant):
+    * period T: median step of the state stamps;
+    * latency of sample k: receive time of the first command answering k minus the
+      stamp of state k; "answered in period": fraction of the state samples answered
+      within T (a missing command counts as not answered). In a lock-step run the
+      stamps and receive times are simulated time, which stands still while the loop
+      waits for the controller; when the recorder stored the DDS source times
+      (``publish_time``, wall clock) the latency is then the command's source time
+      minus the state's: how long the answer took in wall time, which says whether
+      the loop would hold the period in real time;
+    * gaps: state samples missing between the first and the last (sample counter),
+      duplicates, commands missing (states not answered), commands without a state;
+    * controller compute time (``ControllerStatus.compute_time``);
+    * what the recorder counted itself (``hosm_ros_recording`` metadata: samples
+      missed, messages lost by the middleware), when it closed the file.
+
+A file without summary (recorder killed) is analysed from its closed chunks with a
+warning; ``hosm-bag recover`` rewrites it whole.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import struct
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .bag.reader import (
+    COMMAND_TOPIC,
+    DEFAULT_TOPICS,
+    REFERENCE_TOPIC,
+    STATE_TOPIC,
+    STATUS_TOPIC,
+    TRUTH_TOPIC,
+    sample_from_cdr,
+    signals_from_bag,
+)
+from .bag.recover import BagFileError, McapScan, check_bag_file, read_summary
+from .core.metrics import Metrics, compute_metrics, rest_mask
+from .core.plant import PlantParams
+
+__all__ = [
+    "EXPECTED_TYPES",
+    "SETTINGS_METADATA",
+    "RECORDING_METADATA",
+    "BagAnalysis",
+    "BagFileError",
+    "LoopHealth",
+    "analyze_bag",
+    "export_csv",
+    "flatten_message",
+    "parse_settings",
+]
+
+SETTINGS_METADATA = "hosm_ros"  # run settings (hosm_ros.bag.writer.SETTINGS_METADATA)
+RECORDING_METADATA = "hosm_ros_recording"  # the recorder's counts (nodes.bag_recorder)
+EXPECTED_TYPES = {
+    STATE_TOPIC: "hosm_ros_msgs/msg/ActuatorState",
+    COMMAND_TOPIC: "hosm_ros_msgs/msg/ValveCommand",
+    REFERENCE_TOPIC: "hosm_ros_msgs/msg/Reference",
+    STATUS_TOPIC: "hosm_ros_msgs/msg/ControllerStatus",
+    TRUTH_TOPIC: "hosm_ros_msgs/msg/PlantTruth",
+}
+MODES = {0: "siso", 1: "mimo"}  # ControllerStatus.MODE_SISO, MODE_MIMO
+# Share of the progress bar for the raw pass; the decoding in signals_from_bag takes the
+# rest (measured: the raw pass is ~5-15 us a message, the decoding 50-150 us).
+SCAN_SHARE = 0.1
+CALIBRATION_MESSAGES = 100  # per topic, decoded to estimate the reader's time
+READER_OVERHEAD = 1.35  # signals_from_bag time / pure decoding time (measured 1.2-1.6)
+ESTIMATE_CAP = 0.99  # the estimated bar stops here until the reader returns
+_NS = 1_000_000_000
+_EPOCH_NS = 10**17  # stamps beyond this (1973) are system time, below it simulated time
+_PROGRESS_POLL = 0.1  # s, how often the estimated progress is reported
+
+Progress = Callable[[float, str], None]  # (fraction done, phase)
+
+
+@dataclass(frozen=True)
+class LoopHealth:
+    """How the 1 kHz loop kept time in a recorded run (SI units; None = not measurable)."""
+
+    period_s: float | None
+    states: int  # distinct state samples
+    commands: int  # distinct command samples
+    answered_in_period: float | None  # fraction of states answered within period_s
+    latency_p50_s: float | None
+    latency_p99_s: float | None
+    latency_max_s: float | None
+    sample_gaps: int  # state samples missing between the first and the last
+    gap_events: int  # jumps of the sample counter
+    duplicate_states: int
+    commands_missing: int  # state samples without a command
+    commands_without_state: int  # commands answering a sample that is not in the bag
+    compute_time_p50_s: float | None
+    compute_time_p99_s: float | None
+    compute_time_max_s: float | None
+    recorder_missed: int | None  # samples the recorder saw skipped (all topics), if it said
+    recorder_lost: int | None  # messages the middleware reported lost, if it said
+    clock: str  # "system" or "simulated": the clock of the state stamps
+    latency_basis: str  # what latency measures (see the module docstring)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class BagAnalysis:
+    """One bag, analysed."""
+
+    path: str
+    complete: bool
+    mode: str
+    settings: dict[str, Any]
+    metrics: Metrics
+    loop: LoopHealth
+    topics: dict[str, dict[str, Any]]  # topic -> {"type", "messages"}
+    skipped_topics: list[dict[str, Any]]  # topics the analysis does not know
+    recording: dict[str, Any]  # the recorder's own record, parsed
+    warnings: list[str]
+    signals: dict[str, np.ndarray] = field(repr=False)
+
+    @property
+    def name(self) -> str:
+        return Path(self.path).stem
+
+    def to_dict(self) -> dict:
+        """The metrics at top level (keys of ``hosm-sim --json``), then the rest."""
+        return {
+            **self.metrics.to_dict(),
+            "settings": self.settings,
+            "loop_health": self.loop.to_dict(),
+            "bag": {
+                "path": self.path,
+                "complete": self.complete,
+                "mode": self.mode,
+                "topics": self.topics,
+                "skipped_topics": self.skipped_topics,
+                "recording": self.recording,
+                "warnings": self.warnings,
+            },
+        }
+
+
+# --- settings -----------------------------------------------------------------------
+
+def _json_or_text(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except (TypeError, ValueError):
+        return text
+
+
+def parse_settings(record: dict[str, str] | None) -> dict[str, Any]:
+    """Metadata values (strings) back to what they were: JSON where they parse, else text."""
+    return {key: _json_or_text(value) for key, value in (record or {}).items()}
+
+
+# --- raw pass -----------------------------------------------------------------------
+
+_STAMP = {1: struct.Struct("<iI"), 0: struct.Struct(">iI")}  # by CDR endianness flag
+
+
+def _stamp_from_cdr(data: bytes) -> int:
+    """ns of ``header.stamp`` of a serialized message that starts with a std_msgs/Header."""
+    sec, nanosec = _STAMP[data[1] & 1].unpack_from(data, 4)
+    return sec * _NS + nanosec
+
+
+class _Raw:
+    """Per topic, what the loop-health figures need: receive times, stamps, samples."""
+
+    def __init__(self):
+        self.log_ns: list[int] = []
+        self.publish_ns: list[int] = []
+        self.stamp_ns: list[int] = []
+        self.sample: list[int] = []
+        self.data: list[bytes] = []  # every message (status only)
+        self.calibration: list[bytes] = []  # the first few, to time the decoding
+
+    def add(self, log_time: int, publish_time: int, data: bytes, loop: bool, keep: bool) -> None:
+        if len(self.calibration) < CALIBRATION_MESSAGES:
+            self.calibration.append(data)
+        if keep:
+            self.data.append(data)
+        if loop:
+            self.log_ns.append(log_time)
+            self.publish_ns.append(publish_time)
+            self.stamp_ns.append(_stamp_from_cdr(data))
+            self.sample.append(sample_from_cdr(data))
+
+
+def _scan(path: Path, progress: Progress | None):
+    scan = McapScan(path, salvage=False)
+    counts: dict[int, int] = {}
+    raw: dict[str, _Raw] = {}
+    wanted: dict[int, tuple[str, bool, bool] | None] = {}
+    report = None
+    if progress is not None:
+        def report(done: int, size: int) -> None:
+            progress(SCAN_SHARE * done / max(size, 1), "scanning")
+    for channel_id, _, log_time, publish_time, data in scan.messages(report):
+        counts[channel_id] = counts.get(channel_id, 0) + 1
+        target = wanted.get(channel_id, False)
+        if target is False:
+            channel = scan.channels.get(channel_id)
+            if channel is None:  # its channel record was not readable
+                continue
+            schema = scan.schemas.get(channel.schema_id)
+            typ = schema.name if schema is not None else ""
+            ok = typ == EXPECTED_TYPES.get(channel.topic) and channel.message_encoding == "cdr"
+            loop = channel.topic in (STATE_TOPIC, COMMAND_TOPIC)
+            target = (channel.topic, loop, channel.topic == STATUS_TOPIC) if ok else None
+            wanted[channel_id] = target
+        if target is not None:
+            try:
+                raw.setdefault(target[0], _Raw()).add(log_time, publish_time, data, target[1], target[2])
+            except (struct.error, IndexError, KeyError):
+                pass  # a message too short to hold a header: decoding will say more
+    return scan, counts, raw
+
+
+# --- the reader's progress ---------------------------------------------------------
+
+class _DecodeEstimate:
+    """Progress of :func:`~hosm_ros.bag.reader.signals_from_bag`, estimated from the clock.
+
+    The reader takes a path and has no progress callback, and nearly all its time goes
+    into decoding (mcap_ros2, ~50-150 us a message by load). So the cost is measured on
+    the spot, by decoding up to :data:`CALIBRATION_MESSAGES` messages of each topic it
+    will read, and the bar advances with the time spent against that estimate
+    (times :data:`READER_OVERHEAD`, for reading, sorting and alignment), never past
+    :data:`ESTIMATE_CAP` until the reader returns.
+    """
+
+    def __init__(self, seconds: float, callback: Callable[[float], None]):
+        self._seconds = max(seconds, 1e-3)
+        self._callback = callback
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bag-decode-progress", daemon=True)
+
+    @staticmethod
+    def seconds(scan: McapScan, counts: dict[int, int], raw: dict[str, "_Raw"]) -> float:
+        from mcap_ros2.decoder import DecoderFactory
+
+        factory = DecoderFactory()
+        total = 0.0
+        for channel in scan.channels.values():
+            r = raw.get(channel.topic)
+            if channel.topic not in EXPECTED_TYPES or r is None or not r.calibration:
+                continue
+            try:
+                decode = factory.decoder_for(channel.message_encoding, scan.schemas.get(channel.schema_id))
+                start = time.perf_counter()
+                for data in r.calibration:
+                    decode(data)
+                cost = (time.perf_counter() - start) / len(r.calibration)
+            except Exception:  # the reader will report what does not decode
+                continue
+            # The status messages are decoded a second time, here, for compute_time.
+            extra = 1.0 / READER_OVERHEAD if channel.topic == STATUS_TOPIC else 0.0
+            total += cost * counts.get(channel.id, 0) * (1.0 + extra)
+        return total * READER_OVERHEAD
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        while not self._stop.wait(_PROGRESS_POLL):
+            self._callback(min((time.monotonic() - start) / self._seconds, ESTIMATE_CAP))
+
+    def __enter__(self) -> "_DecodeEstimate":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+# --- loop health ---------------------------------------------------------------------
+
+def _percentiles(values: np.ndarray) -> tuple[float | None, float | None, float | None]:
+    if values.size == 0:
+        return None, None, None
+    p50, p99 = np.percentile(values, [50, 99])
+    return float(p50), float(p99), float(np.max(values))
+
+
+def _recorder_counts(recording: dict[str, Any]) -> tuple[int | None, int | None]:
+    missed = lost = None
+    for value in recording.values():
+        if isinstance(value, dict) and "messages" in value:
+            if value.get("missed_gaps") is not None:
+                missed = (missed or 0) + int(value["missed_gaps"])
+            if value.get("lost_qos") is not None:
+                lost = (lost or 0) + int(value["lost_qos"])
+    return missed, lost
+
+
+def _first_per_sample(r: _Raw) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Unique samples sorted, with the stamp, receive and source time of the first to arrive."""
+    samples = np.asarray(r.sample, dtype=np.int64)
+    log_ns = np.asarray(r.log_ns, dtype=np.int64)
+    publish_ns = np.asarray(r.publish_ns, dtype=np.int64)
+    stamp_ns = np.asarray(r.stamp_ns, dtype=np.int64)
+    order = np.lexsort((log_ns, samples))  # by sample, then receive time
+    unique, first = np.unique(samples[order], return_index=True)
+    pick = order[first]
+    return unique, stamp_ns[pick], log_ns[pick], publish_ns[pick], int(samples.size - unique.size)
+
+
+def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]) -> LoopHealth:
+    state = raw.get(STATE_TOPIC, _Raw())
+    command = raw.get(COMMAND_TOPIC, _Raw())
+    s_samples, s_stamp, _, s_pub, duplicates = _first_per_sample(state)
+    c_samples, _, c_log, c_pub, _ = _first_per_sample(command)
+    steps = np.diff(s_samples)
+    gaps = int(np.sum(steps[steps > 1] - 1)) if steps.size else 0
+    stamps = np.unique(s_stamp)
+    period_ns = float(np.median(np.diff(stamps))) if stamps.size >= 2 else None
+    idx = np.searchsorted(c_samples, s_samples)
+    idx = np.minimum(idx, max(c_samples.size - 1, 0))
+    answered = (c_samples[idx] == s_samples) if c_samples.size else np.zeros(s_samples.size, bool)
+    system_stamps = bool(s_stamp.size) and int(s_stamp[0]) > _EPOCH_NS
+    system_sources = bool(s_pub.size) and int(s_pub[0]) > _EPOCH_NS
+    if system_stamps or not system_sources:
+        basis = "command received - state stamp"
+        sent, received = s_stamp[answered], c_log[idx[answered]] if c_samples.size else c_log[:0]
+    else:  # stamps in simulated time, DDS source times on the wall clock (lock-step)
+        basis = "command sent - state sent (wall clock)"
+        sent, received = s_pub[answered], c_pub[idx[answered]] if c_samples.size else c_pub[:0]
+    latency = (received - sent) / _NS
+    in_period = None
+    if period_ns is not None and s_samples.size:
+        in_period = float(np.count_nonzero(latency <= period_ns / _NS) / s_samples.size)
+    orphans = int(np.count_nonzero(~np.isin(c_samples, s_samples)))
+    compute = np.asarray([float(m.compute_time) for m in statuses], dtype=float)
+    compute = compute[np.isfinite(compute)]
+    missed, lost = _recorder_counts(recording)
+    p50, p99, pmax = _percentiles(latency)
+    c50, c99, cmax = _percentiles(compute)
+    clock = "system" if system_stamps else "simulated"
+    return LoopHealth(
+        period_s=None if period_ns is None else period_ns / _NS,
+        states=int(s_samples.size), commands=int(c_samples.size), answered_in_period=in_period,
+        latency_p50_s=p50, latency_p99_s=p99, latency_max_s=pmax,
+        sample_gaps=gaps, gap_events=int(np.count_nonzero(steps > 1)), duplicate_states=duplicates,
+        commands_missing=int(s_samples.size - np.count_nonzero(answered)),
+        commands_without_state=orphans,
+        compute_time_p50_s=c50, compute_time_p99_s=c99, compute_time_max_s=cmax,
+        recorder_missed=missed, recorder_lost=lost, clock=clock, latency_basis=basis)
+
+
+def _decode_all(scan: McapScan, r: _Raw | None, topic: str) -> list:
+    """Decode the kept raw messages of ``topic`` (mcap_ros2, from the stored schema)."""
+    if r is None or not r.data:
+        return []
+    from mcap_ros2.decoder import DecoderFactory
+
+    channel = next(ch for ch in scan.channels.values() if ch.topic == topic)
+    decode = DecoderFactory().decoder_for(channel.message_encoding, scan.schemas.get(channel.schema_id))
+    return [decode(d) for d in r.data]
+
+
+# --- metrics -------------------------------------------------------------------------
+
+def _metrics(signals: dict, mode: str, warnings: list[str]) -> Metrics:
+    """compute_metrics with the choices of closedloop.simulate (see the module docstring)."""
+    plant = PlantParams()
+    t = np.asarray(signals["t"], float)
+    t = t - t[0]
+    keep = np.isfinite(signals["position_ref"]) & np.isfinite(signals["velocity_ref"])
+    if not np.any(keep):
+        raise BagFileError(f"no state sample has a {REFERENCE_TOPIC} sample at its stamp "
+                           "(within half a period); the tracking error needs the reference")
+    if not np.all(keep):
+        warnings.append(f"{int(np.count_nonzero(~keep))} sample(s) without a reference "
+                        "(/reference) left out of the metrics")
+
+    def take(key):
+        return np.asarray(signals[key])[keep] if key in signals else None
+
+    t = t[keep]
+    saturated = take("saturated")
+    if saturated is None:
+        saturated = np.zeros(t.size, bool)
+    mimo = mode == "mimo"
+    air = take("air_consumed")
+    if air is not None:
+        air = air[np.isfinite(air)]
+    pressure_n = take("true_pressure_n")
+    if pressure_n is None or not np.all(np.isfinite(pressure_n)):
+        pressure_n = take("pressure_n")
+    metrics = compute_metrics(
+        t, take("position"), take("position_ref"), take("u_p"), take("u_n"), saturated,
+        rest_mask(t, take("velocity_ref")),
+        pressure_p=take("pressure_p") if mimo else None,
+        pressure_ref=take("pressure_ref") if mimo else None,
+        pressure_n=pressure_n,
+        air_consumed=air if air is not None and air.size else None,
+        stroke=plant.stroke, p_min=plant.p_exhaust, p_max=plant.p_supply)
+    if "saturated" not in signals:
+        metrics = replace(metrics, saturated_fraction=float("nan"))
+    return metrics
+
+
+def _mode(settings: dict[str, Any], statuses: list, warnings: list[str]) -> str:
+    declared = str(settings.get("mode", "")).lower() or None
+    seen = sorted({MODES.get(int(m.mode), f"mode {int(m.mode)}") for m in statuses})
+    if declared in MODES.values():
+        if seen and seen != [declared]:
+            warnings.append(f"settings say mode {declared}, /controller/status says {', '.join(seen)}")
+        return declared
+    if len(seen) == 1 and seen[0] in MODES.values():
+        return seen[0]
+    warnings.append("controller mode unknown (no 'mode' setting, no /controller/status): "
+                    "analysed as SISO (no pressure error)")
+    return "siso"
+
+
+# --- the analysis --------------------------------------------------------------------
+
+def analyze_bag(path: str | os.PathLike, progress: Progress | None = None) -> BagAnalysis:
+    """Metrics, loop health and settings of one recorded run.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        An ``.mcap`` file written by ``bag_recorder`` (or ``BagWriter``); one without
+        summary is read from its closed chunks, with a warning.
+    progress : callable, optional
+        ``progress(fraction, phase)``, fraction in [0, 1], from a helper thread too.
+
+    Raises
+    ------
+    BagFileError
+        The file is no MCAP file, holds no readable ``/actuator/state`` or
+        ``/actuator/command`` messages, or a topic of the contract has another type.
+    """
+    p = check_bag_file(path)
+    warnings: list[str] = []
+    summary = read_summary(p)
+    complete = summary is not None
+    scan, counts, raw = _scan(p, progress)
+    if not complete:
+        warnings.append(f"incomplete file ({scan.stop}): analysed the {scan.messages_read} "
+                        "messages of its closed chunks; run hosm-bag recover")
+    elif not scan.complete:
+        warnings.append(f"the summary is valid but the data is damaged ({scan.stop}); "
+                        "counts and loop health stop there")
+    for problem in scan.problems:
+        warnings.append(problem)
+
+    topics: dict[str, dict[str, Any]] = {}
+    skipped: list[dict[str, Any]] = []
+    for channel in scan.channels.values():
+        schema = scan.schemas.get(channel.schema_id)
+        typ = schema.name if schema is not None else ""
+        entry = {"type": typ, "messages": counts.get(channel.id, 0)}
+        topics[channel.topic] = entry
+        expected = EXPECTED_TYPES.get(channel.topic)
+        if channel.topic not in DEFAULT_TOPICS:
+            skipped.append({"topic": channel.topic, **entry})
+        elif expected is not None and typ != expected:
+            raise BagFileError(f"{p}: topic {channel.topic} has type {typ or '(no schema)'}, "
+                               f"expected {expected}")
+    for topic, what in ((STATE_TOPIC, "states"), (COMMAND_TOPIC, "commands")):
+        if not topics.get(topic, {}).get("messages"):
+            found = ", ".join(sorted(topics)) or "none"
+            reason = f" ({scan.stop})" if not scan.complete else ""
+            raise BagFileError(f"{p}: no readable {topic} messages{reason}; nothing to analyse "
+                               f"without the {what} (topics: {found})")
+
+    settings = parse_settings(next((m.metadata for m in reversed(scan.metadata)
+                                    if m.name == SETTINGS_METADATA), None))
+    recording = parse_settings(next((m.metadata for m in reversed(scan.metadata)
+                                     if m.name == RECORDING_METADATA), None))
+
+    watcher = None
+    if progress is not None:
+        progress(SCAN_SHARE, "decoding")
+        watcher = _DecodeEstimate(_DecodeEstimate.seconds(scan, counts, raw),
+                                  lambda f: progress(SCAN_SHARE + (1 - SCAN_SHARE) * f, "decoding"))
+    try:
+        with watcher if watcher is not None else contextlib.nullcontext():
+            signals = signals_from_bag(p, recover=not complete)
+            statuses = _decode_all(scan, raw.get(STATUS_TOPIC), STATUS_TOPIC)
+    except Exception as exc:  # the reader's errors vary (mcap, decoder, struct): name the file
+        raise BagFileError(f"{p}: cannot be decoded ({type(exc).__name__}: {exc})") from exc
+    if "t" not in signals or not len(signals["t"]):
+        raise BagFileError(f"{p}: no state sample has a command answering it; nothing to analyse")
+    for key, label in (("missing_reference", "/reference"), ("missing_status", "/controller/status"),
+                       ("missing_truth", "/plant/truth")):
+        if signals.get(key):
+            warnings.append(f"{signals[key]} sample(s) without {label}")
+    for key in ("position_ref", "velocity_ref"):
+        if key not in signals:
+            raise BagFileError(f"{p}: no {REFERENCE_TOPIC} messages; the tracking error needs the reference")
+
+    mode = _mode(settings, statuses, warnings)
+    try:
+        metrics = _metrics(signals, mode, warnings)
+    except BagFileError as exc:
+        raise BagFileError(f"{p}: {exc}") from None
+    loop = _loop_health(raw, statuses, recording)
+    if progress is not None:
+        progress(1.0, "done")
+    return BagAnalysis(path=str(p), complete=complete, mode=mode, settings=settings,
+                       metrics=metrics, loop=loop, topics=topics, skipped_topics=skipped,
+                       recording=recording, warnings=warnings, signals=signals)
+
+
+# --- CSV ---------------------------------------------------------------------------------
+
+def flatten_message(message: Any, prefix: str = "") -> dict[str, Any]:
+    """Field name (``header.stamp.sec``) to value for a decoded message.
+
+    Nested messages are flattened with dots; arrays (of numbers or of messages) go into
+    one cell as JSON, so every message of a type has the same columns.
+    """
+    out: dict[str, Any] = {}
+    for name in getattr(message, "__slots__", ()):
+        value = getattr(message, name)
+        key = prefix + name
+        if hasattr(value, "__slots__"):
+            out.update(flatten_message(value, key + "."))
+        elif isinstance(value, (list, tuple, bytes, bytearray, np.ndarray)):
+            out[key] = json.dumps(_plain(value))
+        else:
+            out[key] = value
+    return out
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "__slots__"):
+        return {name: _plain(getattr(value, name)) for name in value.__slots__}
+    if isinstance(value, (bytes, bytearray)):
+        return list(value)
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
+
+
+def csv_name(topic: str) -> str:
+    """``/actuator/state`` -> ``actuator_state.csv``."""
+    name = topic.strip("/").replace("/", "_") or "root"
+    return "".join(c if c.isalnum() or c in "_-." else "_" for c in name) + ".csv"
+
+
+def export_csv(path: str | os.PathLike, directory: str | os.PathLike,
+               topics: Iterable[str] | None = None,
+               progress: Progress | None = None) -> tuple[list[Path], list[str]]:
+    """One CSV per topic in ``directory``: ``log_time_ns, publish_time_ns`` then the fields.
+
+    Rows in receive-time order. Reads the closed chunks of an incomplete file. Returns
+    the files written and the topics left out (no ``ros2msg``/``cdr`` decoder), with why.
+    """
+    from mcap_ros2.decoder import DecoderFactory
+
+    p = check_bag_file(path)
+    out_dir = Path(directory)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    wanted = None if topics is None else set(topics)
+    scan = McapScan(p, salvage=False)
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
+    rows: dict[str, list[tuple[int, int, dict]]] = {}
+    left_out: dict[str, str] = {}
+    report = None
+    if progress is not None:
+        def report(done: int, size: int) -> None:
+            progress(done / max(size, 1), "csv")
+    for channel_id, _, log_time, publish_time, data in scan.messages(report):
+        decode = decoders.get(channel_id)
+        channel = scan.channels.get(channel_id)
+        if channel is None:  # its channel record was not readable
+            continue
+        if decode is None:
+            if channel.topic in left_out or (wanted is not None and channel.topic not in wanted):
+                continue
+            try:
+                decode = factory.decoder_for(channel.message_encoding, scan.schemas.get(channel.schema_id))
+            except Exception as exc:  # a schema mcap_ros2 cannot parse
+                decode, why = None, f"schema does not parse ({exc})"
+            else:
+                why = f"no decoder for {channel.message_encoding!r} messages"
+            if decode is None:
+                left_out[channel.topic] = why
+                continue
+            decoders[channel_id] = decode
+        try:
+            fields = flatten_message(decode(data))
+        except Exception as exc:  # one undecodable message: say so, keep the topic
+            left_out.setdefault(channel.topic + " (some messages)", f"cannot decode ({exc})")
+            continue
+        rows.setdefault(channel.topic, []).append((log_time, publish_time, fields))
+    written = []
+    for topic, items in rows.items():
+        items.sort(key=lambda item: item[0])
+        file = out_dir / csv_name(topic)
+        columns = ["log_time_ns", "publish_time_ns", *items[0][2].keys()]
+        with open(file, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(columns)
+            for log_time, publish_time, fields in items:
+                w.writerow([log_time, publish_time, *fields.values()])
+        written.append(file)
+    return written, [f"{t}: {why}" for t, why in left_out.items()]

@@ -1,0 +1,316 @@
+"""``hosm-analyze``: metrics, loop health and settings of recorded runs, side by side.
+
+For each bag (an ``.mcap`` file of ``bag_recorder`` or ``hosm-bringup --bag``): the
+metrics of ``hosm-sim`` (same code, :func:`hosm_ros.core.metrics.compute_metrics`),
+the loop health (answered within the period, latency, gaps in ``sample``, commands
+missing; :class:`hosm_ros.analysis.LoopHealth`) and the run's settings (MCAP metadata
+``hosm_ros``). Several bags make one table, one column per bag.
+
+Examples
+--------
+::
+
+    hosm-analyze bags/siso.mcap                       # table, with the paper's column
+    hosm-analyze bags/siso.mcap bags/mimo.mcap        # side by side
+    hosm-analyze bags/*.mcap --json                   # one JSON object per bag, per line
+    hosm-analyze bags/siso.mcap --plot figs --csv csv # PNG figures, one CSV per topic
+
+Exit status: 0 every bag analysed (an incomplete file is analysed from its closed
+chunks, with a warning), 1 some bags could not be, 2 none could be (or bad usage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, TextIO
+
+from ..analysis import BagAnalysis, analyze_bag, export_csv
+from ..core.errors import HosmError
+from .sim import PAPER, format_table
+
+__all__ = ["ProgressBar", "build_parser", "format_report", "main"]
+
+PROG = "hosm-analyze"
+LABEL_WIDTH = 26  # the label column of hosm_ros.cli.sim.format_table
+SETTINGS_WIDTH = 28  # widest settings column; longer values are cut (full in --json)
+PROGRESS_DELAY = 1.0  # s: a bag read faster than this shows no bar
+PROGRESS_REDRAW = 0.1  # s between two redraws of the bar
+BAR_WIDTH = 30  # characters
+
+
+class ProgressBar:
+    """``name  [##########..........]  33%  decoding  2.1 s`` on one line of ``stream``.
+
+    Drawn in place (carriage return) only once ``delay`` s have passed, at most every
+    :data:`PROGRESS_REDRAW` s; :meth:`close` ends the line. Thread-safe: the bag
+    reader's progress comes from a helper thread.
+    """
+
+    def __init__(self, label: str, stream: TextIO | None = None, *, delay: float = PROGRESS_DELAY,
+                 enabled: bool = True, clock: Callable[[], float] = time.monotonic):
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.delay = delay
+        self.enabled = enabled
+        self._clock = clock
+        self._start = clock()
+        self._last_draw = -math.inf
+        self._fraction = 0.0
+        self._phase = ""
+        self._shown = False
+        self._lock = threading.Lock()
+
+    def __call__(self, fraction: float, phase: str = "") -> None:
+        self.update(fraction, phase)
+
+    def update(self, fraction: float, phase: str = "") -> None:
+        with self._lock:
+            self._fraction = min(max(float(fraction), self._fraction if phase == self._phase else 0.0), 1.0)
+            self._phase = phase or self._phase
+            now = self._clock()
+            if not self.enabled or now - self._start < self.delay or now - self._last_draw < PROGRESS_REDRAW:
+                return
+            self._draw(now)
+
+    def _draw(self, now: float) -> None:
+        filled = int(self._fraction * BAR_WIDTH)
+        bar = "#" * filled + "." * (BAR_WIDTH - filled)
+        text = f"\r{self.label}  [{bar}] {self._fraction:4.0%}  {self._phase:<9} {now - self._start:5.1f} s"
+        self.stream.write(text)
+        self.stream.flush()
+        self._last_draw = now
+        self._shown = True
+
+    def close(self) -> None:
+        with self._lock:
+            if self._shown:
+                self._fraction = 1.0
+                self._phase = "done"
+                self._draw(self._clock())
+                self.stream.write("\n")
+                self.stream.flush()
+
+
+# --- the table ---------------------------------------------------------------------------
+
+def _cell(value: Any, scale: float = 1.0) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int) and scale == 1.0:
+        return str(value)
+    if isinstance(value, (int, float)):
+        return f"{value * scale:.3g}"
+    text = value if isinstance(value, str) else json.dumps(value)
+    return text
+
+
+# (key of LoopHealth, label, scale, unit)
+LOOP_ROWS = (
+    ("period_s", "period", 1e3, "ms"),
+    ("states", "state samples", 1.0, ""),
+    ("answered_in_period", "answered in period", 100.0, "%"),
+    ("latency_p50_s", "latency p50", 1e3, "ms"),
+    ("latency_p99_s", "latency p99", 1e3, "ms"),
+    ("latency_max_s", "latency max", 1e3, "ms"),
+    ("sample_gaps", "samples missing (gaps)", 1.0, ""),
+    ("duplicate_states", "states duplicated", 1.0, ""),
+    ("commands_missing", "commands missing", 1.0, ""),
+    ("commands_without_state", "commands without state", 1.0, ""),
+    ("compute_time_p99_s", "compute time p99", 1e3, "ms"),
+    ("compute_time_max_s", "compute time max", 1e3, "ms"),
+    ("recorder_missed", "recorder: samples missed", 1.0, ""),
+    ("recorder_lost", "recorder: lost (QoS)", 1.0, ""),
+    ("clock", "clock of the stamps", 1.0, ""),
+)
+# Settings shown first, in this order, when a bag has them.
+SETTINGS_FIRST = ("mode", "timing", "mass_kg", "mass", "gains", "gains_file", "duration_s", "duration", "seed")
+
+
+def _flatten(settings: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _paper_key(a: BagAnalysis) -> tuple[str, float] | None:
+    mass = a.settings.get("mass_kg", a.settings.get("mass", 32.0))
+    try:
+        return a.mode, float(mass)
+    except (TypeError, ValueError):
+        return None
+
+
+def _row(label: str, cells: list[str], width: int) -> str:
+    if len(label) > LABEL_WIDTH - 1:
+        label = label[:LABEL_WIDTH - 2] + "~"
+    cells = [c if len(c) < width else c[:width - 2] + "~" for c in cells]
+    return f"{label:<{LABEL_WIDTH}}" + "".join(f"{c:>{width}}" for c in cells)
+
+
+def _setting(value: Any) -> str:
+    """A setting as a cell; a path by its file name (the full path is in --json)."""
+    if isinstance(value, str) and "/" in value and " " not in value:
+        return value.rstrip("/").rsplit("/", 1)[-1] or value
+    return _cell(value)
+
+
+def _settings_block(analyses: list[tuple[str, BagAnalysis]]) -> list[str]:
+    flat = [_flatten(a.settings) for _, a in analyses]
+    keys = sorted({k for f in flat for k in f},
+                  key=lambda k: (SETTINGS_FIRST.index(k) if k in SETTINGS_FIRST else len(SETTINGS_FIRST), k))
+    title = "settings (MCAP metadata 'hosm_ros'" + ("; * differs)" if len(analyses) > 1 else ")")
+    if not keys:
+        return [title, "  (none recorded)"]
+    cells = {k: [_setting(f.get(k)) for f in flat] for k in keys}
+    longest = max(len(c) for row in cells.values() for c in row)
+    width = min(max(14, longest + 2, *(len(name) + 2 for name, _ in analyses)), SETTINGS_WIDTH)
+    lines = [title, f"{'':<{LABEL_WIDTH}}" + "".join(f"{name:>{width}}" for name, _ in analyses)]
+    for key in keys:
+        mark = "*" if len(analyses) > 1 and len(set(cells[key])) > 1 else " "
+        lines.append(_row(f"{mark}{key}", cells[key], width))
+    return lines
+
+
+def format_report(analyses: list[tuple[str, BagAnalysis]]) -> str:
+    """The side-by-side report: the bags, their settings, metrics (``hosm-sim``'s rows
+    and table), loop health.
+
+    One column per bag; the paper's bench figures as a last column when every bag is
+    the same case of the paper (mode and mass).
+    """
+    keys = {_paper_key(a) for _, a in analyses}
+    paper = PAPER.get(next(iter(keys))) if len(keys) == 1 and None not in keys else None
+    heads = [name for name, _ in analyses] + (["paper (bench)"] if paper is not None else [])
+    width = max(14, *(len(h) + 2 for h in heads))  # as format_table sizes its columns
+    lines = []
+    for name, a in analyses:
+        state = "complete" if a.complete else "INCOMPLETE (closed chunks only)"
+        lines.append(f"{name}: {a.path} ({state}), {a.mode.upper()}, {a.metrics.samples} samples, "
+                     f"{a.metrics.duration_s:.3f} s")
+    lines.append("")
+    lines.extend(_settings_block(analyses))
+    lines.append("")
+    lines.append("metrics (as hosm-sim)")
+    lines.append(format_table([(name, a.metrics.to_dict()) for name, a in analyses], paper))
+    lines.append("")
+    lines.append("loop health")
+    for key, label, scale, unit in LOOP_ROWS:
+        values = [_cell(getattr(a.loop, key), scale) for _, a in analyses]
+        lines.append(_row(f"{label} ({unit})" if unit else label, values, width))
+    for basis in sorted({a.loop.latency_basis for _, a in analyses}):
+        users = [name for name, a in analyses if a.loop.latency_basis == basis]
+        which = "" if len(users) == len(analyses) else f" ({', '.join(users)})"
+        lines.append(f"latency{which}: {basis}")
+    for name, a in analyses:
+        for s in a.skipped_topics:
+            lines.append(f"{name}: skipped {s['topic']} ({s['type'] or 'no schema'}, "
+                         f"{s['messages']} messages): not a topic of hosm_ros")
+    return "\n".join(lines)
+
+
+# --- main --------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=PROG, description=__doc__.split("\n")[0].split(": ", 1)[1],
+        epilog="Exit status: 0 all bags analysed, 1 some not, 2 none (or bad usage).")
+    ap.add_argument("bags", nargs="+", metavar="BAG", help="MCAP files (.mcap)")
+    ap.add_argument("--json", action="store_true",
+                    help="print one JSON object per bag and line (SI units; the metric keys of hosm-sim --json)")
+    ap.add_argument("--plot", metavar="DIR", help="write the figures (PNG, mm/bar/V) to DIR: "
+                    "<bag>_<figure>.png, and overlay_<figure>.png for several bags")
+    ap.add_argument("--csv", metavar="DIR", help="write one CSV per topic to DIR/<bag>/<topic>.csv")
+    ap.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
+                    help="progress bar on stderr for bags that take over 1 s to read "
+                         "(auto: when stderr is a terminal)")
+    return ap
+
+
+def _names(paths: list[str]) -> list[str]:
+    """Column names: the file stems, numbered where two are the same."""
+    stems = [Path(p).stem for p in paths]
+    out = []
+    for i, stem in enumerate(stems):
+        out.append(stem if stems.count(stem) == 1 else f"{stem}-{stems[:i + 1].count(stem)}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    show = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
+    analysed: list[tuple[str, BagAnalysis]] = []
+    failed = 0
+    for name, path in zip(_names(args.bags), args.bags):
+        bar = ProgressBar(name, enabled=show)
+        try:
+            analysis = analyze_bag(path, progress=bar)
+        except HosmError as exc:
+            bar.close()
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        except OSError as exc:
+            bar.close()
+            print(f"{PROG}: error: {path}: {exc.strerror or exc}", file=sys.stderr)
+            failed += 1
+            continue
+        notes = []
+        if args.csv:
+            try:
+                files, left_out = export_csv(path, Path(args.csv) / name, progress=bar)
+            except (HosmError, OSError) as exc:
+                analysis.warnings.append(f"--csv: {getattr(exc, 'strerror', None) or exc}")
+            else:
+                analysis.warnings.extend(f"--csv: {item}" for item in left_out)
+                notes.append(f"{PROG}: {name}: {len(files)} CSV files in {Path(args.csv) / name}")
+        bar.close()
+        for note in notes:
+            print(note, file=sys.stderr)
+        for warning in analysis.warnings:
+            print(f"{PROG}: warning: {name}: {warning}", file=sys.stderr)
+        analysed.append((name, analysis))
+    if analysed:
+        if args.json:
+            for _, a in analysed:
+                print(json.dumps(a.to_dict(), allow_nan=True))
+        else:
+            print(format_report(analysed))
+        if args.plot:
+            try:
+                written = _plot(analysed, args.plot)
+            except OSError as exc:
+                print(f"{PROG}: error: --plot {args.plot}: {exc.strerror or exc}", file=sys.stderr)
+                return 2
+            print(f"{PROG}: {len(written)} figures in {args.plot}", file=sys.stderr)
+    if not analysed:
+        return 2
+    return 1 if failed else 0
+
+
+def _plot(analysed: list[tuple[str, BagAnalysis]], directory: str) -> list:
+    from ..plotting import Run, plot_figures
+
+    runs = [Run(name, a.signals, pressure_controlled=a.mode == "mimo") for name, a in analysed]
+    written = []
+    for run, (_, a) in zip(runs, analysed):
+        title = f"{run.label} ({a.mode.upper()})"
+        written += plot_figures(run, directory, run.label, title=title)
+    if len(runs) > 1:
+        written += plot_figures(runs, directory, "overlay", title="overlay")
+    return written
+
+
+if __name__ == "__main__":
+    sys.exit(main())

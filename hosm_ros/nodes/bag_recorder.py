@@ -1,0 +1,474 @@
+# SPDX-License-Identifier: Apache-2.0
+r"""``bag_recorder``: record the hosm_ros topics into one MCAP file that rosbag2 reads.
+
+::
+
+    bag_recorder --ros-args -p path:=bags/run1.mcap -p "settings:='{\"mode\": \"siso\"}'"
+    ros2 run hosm_ros bag_recorder --ros-args -p path:=bags/run1.mcap
+
+(``-p`` values are YAML: a JSON object must be quoted as a YAML string, as above, or
+given in a parameter file as ``settings: '{"mode": "siso"}'``.)
+
+What it does
+    Polls the graph every :data:`GRAPH_PERIOD` s for the ``topics`` (default: the
+    seven of the topic contract) and subscribes to each as soon as it has a
+    publisher, with ``raw=True``: the CDR bytes go to
+    :class:`hosm_ros.bag.BagWriter` unchanged (no deserialization), with the
+    receive time as MCAP ``log_time`` and the DDS source timestamp as
+    ``publish_time``. Receive time is the node clock at reception: under
+    ``use_sim_time`` its ``now()`` (sim time, as rosbag2 records); otherwise the
+    node clock is the system clock, and the middleware's reception stamp on that
+    clock is used (free, and taken before any queueing). Each channel stores the
+    publishers' offered QoS (rosbag2 v9 YAML) and type hash.
+
+Cost
+    A wait of the rclpy executor costs ~0.1 ms of Python, so the recorder avoids one
+    wait per message: the spin loop pauses :data:`BATCH_PAUSE` after each callback
+    (:func:`spin_batched`), and each callback takes, besides the message it was
+    given, every message already queued on its subscription (up to
+    :data:`DRAIN_MAX`). Measured on the 2-core machine, busy with other work: 5
+    topics x 1 kHz (3 publisher processes) use ~23 % of one core, 5 x 2 kHz ~36 %,
+    with no message lost. Under ``use_sim_time`` there is no pause (the log time is
+    ``now()`` at the take), which costs ~0.1 ms per message more.
+
+QoS
+    keep last ``queue_depth``; reliable if every publisher seen offers reliable,
+    else best effort; transient local if every publisher offers it (the latched
+    ``/reference`` samples), else volatile: the rule of rosbag2's
+    ``adapt_request_to_offers``, so the subscription always matches. A publisher
+    appearing later with an incompatible offer is reported (``incompatible_qos``).
+
+What it counts
+    per topic, the messages written; for the types with ``header, uint64 sample``
+    (all of hosm_ros_msgs) the samples skipped (sum of next - last - 1 over forward
+    jumps); and the ``message_lost`` events of the middleware (Fast DDS supports
+    the event in Jazzy: it reports samples a reliable publisher dropped from its
+    keep-last history before delivering them; those are also gaps). At the end it
+    logs ``topic: N messages, M missed (gaps), L lost (QoS)`` per topic (``n/a``
+    for a topic without a ``sample`` field) and writes the counts as MCAP metadata
+    ``hosm_ros_recording``. Samples published before the subscription matched are
+    not counted: the first sample received is stored as ``first_sample``.
+
+Stopping
+    SIGINT and SIGTERM: rclpy's handlers (installed for both) shut the context down
+    and wake the executor at once; the small Python handlers installed before
+    ``rclpy.init`` (which rclpy chains to) only note which signal came, so no
+    ``KeyboardInterrupt`` can cut a callback in half. The file is then closed with
+    its summary; exit status 0. An exception in a callback still closes the file
+    (``finally``) and exits non-zero. Invalid parameters: exit status 2. A SIGKILL
+    loses the open chunk only (see :mod:`hosm_ros.bag.writer`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from hosm_ros.bag import (
+    CHUNK_SIZE,
+    DEFAULT_TOPICS,
+    MAX_CHUNK_AGE_S,
+    BagWriter,
+    QosProfile as BagQos,
+    SchemaNotFoundError,
+    has_header_and_sample,
+    sample_from_cdr,
+)
+from hosm_ros.core.errors import ParameterError
+from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+
+NODE_NAME = "bag_recorder"
+GRAPH_PERIOD = 0.5  # s, steady clock: graph poll for the topics not subscribed yet
+STATUS_PERIOD = 5.0  # s, steady clock: one status line (never per message)
+RECORDING_METADATA = "hosm_ros_recording"  # MCAP metadata record with the counts
+DRAIN_MAX = 500  # messages a callback takes from its queue after the one it was given
+# s, pause of the spin loop after each callback (not under use_sim_time): the messages
+# of ~5 pauses queue up meanwhile and are taken in one go (see spin_batched).
+BATCH_PAUSE = 0.002
+_U32 = 0xFFFFFFFF  # MCAP's sequence field is a uint32
+
+SPECS = [
+    ParamSpec("path", str, "", "", "output MCAP file (.mcap); required; must not exist yet, "
+              "its folder must exist and be writable", read_only=True),
+    ParamSpec("topics", list, list(DEFAULT_TOPICS), "", "topics to record; each is subscribed "
+              f"when it has a publisher (graph polled every {GRAPH_PERIOD:g} s)", read_only=True),
+    ParamSpec("settings", str, "{}", "", "JSON object of run settings, stored as MCAP metadata "
+              "'hosm_ros' (values turned into strings)", read_only=True),
+    ParamSpec("queue_depth", int, 1000, "messages", "history depth (keep last) of every "
+              "subscription", min=1, max=100_000, read_only=True),
+]
+
+
+def _check_path(text: str) -> Path:
+    """The output path, checked before anything is subscribed."""
+    if not text.strip():
+        raise ParameterError("path", "required: the output .mcap file "
+                                     "(e.g. -p path:=bags/run.mcap)")
+    path = Path(text).expanduser()
+    folder = path.parent.resolve()
+    if not folder.is_dir():
+        raise ParameterError("path", f"folder {folder} does not exist (path = {text!r})")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ParameterError("path", f"folder {folder} is not writable (path = {text!r})")
+    if path.exists():
+        raise ParameterError("path", f"{text!r} exists; recordings are never overwritten, "
+                                     "choose a new path")
+    return path
+
+
+def _check_settings(text: str) -> dict[str, str]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ParameterError("settings", f"must be a JSON object, got {text!r} ({exc})") from None
+    if not isinstance(value, dict):
+        raise ParameterError("settings", f"must be a JSON object, got {text!r}")
+    return {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in value.items()}
+
+
+def _check_topics(topics: list[str]) -> list[str]:
+    if not topics:
+        raise ParameterError("topics", "must name at least one topic")
+    for name in topics:
+        if not name.startswith("/") or name.endswith("/") or " " in name:
+            raise ParameterError("topics", f"{name!r} is not an absolute topic name "
+                                           "(like /actuator/state)")
+    if len(set(topics)) != len(topics):
+        raise ParameterError("topics", f"lists a topic twice: {topics}")
+    return list(topics)
+
+
+def _message_class(type_name: str):
+    package, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
+
+
+def _bag_qos(qos: QoSProfile) -> BagQos:
+    """An rclpy QoS profile as the writer stores it (policy short names, ns)."""
+    return BagQos(
+        history=qos.history.short_key,
+        depth=int(qos.depth),
+        reliability=qos.reliability.short_key,
+        durability=qos.durability.short_key,
+        deadline_ns=qos.deadline.nanoseconds,
+        lifespan_ns=qos.lifespan.nanoseconds,
+        liveliness=qos.liveliness.short_key,
+        liveliness_lease_duration_ns=qos.liveliness_lease_duration.nanoseconds,
+        avoid_ros_namespace_conventions=bool(qos.avoid_ros_namespace_conventions),
+    )
+
+
+class _TopicStats:
+    """What one subscription received and missed (plain attributes: the hot path)."""
+
+    __slots__ = ("topic", "type_name", "has_sample", "count", "gaps", "lost", "first_sample",
+                 "last_sample", "lost_supported", "subscription")
+
+    def __init__(self, topic: str, type_name: str, has_sample: bool):
+        self.topic = topic
+        self.type_name = type_name
+        self.has_sample = has_sample
+        self.count = 0
+        self.gaps = 0
+        self.lost = 0
+        self.first_sample: int | None = None
+        self.last_sample: int | None = None
+        self.lost_supported = True
+        self.subscription = None
+
+    def on_message_lost(self, info) -> None:
+        self.lost += int(info.total_count_change)
+
+    def summary(self) -> str:
+        missed = str(self.gaps) if self.has_sample else "n/a"
+        lost = str(self.lost) if self.lost_supported else "n/a"
+        return f"{self.topic}: {self.count} messages, {missed} missed (gaps), {lost} lost (QoS)"
+
+    def as_metadata(self) -> str:
+        return json.dumps({
+            "type": self.type_name,
+            "messages": self.count,
+            "missed_gaps": self.gaps if self.has_sample else None,
+            "lost_qos": self.lost if self.lost_supported else None,
+            "first_sample": self.first_sample,
+            "last_sample": self.last_sample,
+        })
+
+
+class BagRecorder(Node):
+    """Subscribes to the topics as they appear and appends their bytes to the MCAP file."""
+
+    def __init__(self):
+        super().__init__(NODE_NAME)
+        v = declare(self, SPECS)
+        path = _check_path(v["path"])
+        self._topics = _check_topics(v["topics"])
+        settings = _check_settings(v["settings"])
+        self._depth = v["queue_depth"]
+        # ros_params refuses run-time changes of undeclared parameters: fixed for the run.
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        # Batching delays the take, not the reception stamp used as log time; under sim
+        # time the log time is now() at the take, so each message is taken at once.
+        self.batch_pause = 0.0 if self._sim_time else BATCH_PAUSE
+        try:
+            self._writer = BagWriter(path, settings=settings)
+        except OSError as exc:
+            raise ParameterError("path", f"cannot create {str(path)!r}: {exc}") from None
+        self._path = path
+        self._stats: dict[str, _TopicStats] = {}
+        self._waiting = [t for t in self._topics]
+        self._t0 = time.monotonic()
+        self._last_status = (self._t0, 0)
+        self.stop_reason = "shutdown"
+
+        log = self.get_logger()
+        log.info(f"parameters: {format_values(v, SPECS)}")
+        for name in unknown_overrides(self, SPECS):
+            log.warning(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
+        log.info(f"recording to {path} (chunks of {CHUNK_SIZE // 1024} KiB, closed after "
+                 f"{MAX_CHUNK_AGE_S:g} s at most)")
+        try:
+            steady = Clock(clock_type=ClockType.STEADY_TIME)  # not sim time: /clock may pause
+            self._graph_timer = self.create_timer(GRAPH_PERIOD, self._on_graph_timer, clock=steady)
+            self._status_timer = self.create_timer(STATUS_PERIOD, self._on_status_timer,
+                                                   clock=steady)
+            self._on_graph_timer()
+        except BaseException:
+            self._writer.close()  # main() never gets this node: close the file here
+            raise
+
+    # -- subscriptions -----------------------------------------------------------------
+    def _on_graph_timer(self) -> None:
+        self._writer.flush_stale()
+        if not self._waiting:
+            return
+        types = dict(self.get_topic_names_and_types())
+        for topic in list(self._waiting):
+            names = types.get(topic)
+            if not names:
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue  # only subscribers so far: wait for an offer to adapt to
+            self._waiting.remove(topic)
+            if len(names) > 1:
+                self.get_logger().warning(f"{topic} has several types {names}; recording {names[0]}")
+            self._subscribe(topic, names[0], publishers)
+
+    def _request_qos(self, publishers) -> QoSProfile:
+        offers = [p.qos_profile for p in publishers]
+        reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in offers)
+        latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offers)
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self._depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+        )
+
+    def _subscribe(self, topic: str, type_name: str, publishers) -> None:
+        log = self.get_logger()
+        try:
+            msg_type = _message_class(type_name)
+        except (ImportError, AttributeError, ValueError) as exc:
+            log.error(f"{topic}: type {type_name} is not importable here ({exc}); not recorded")
+            return
+        hashes = sorted({str(p.topic_type_hash) for p in publishers})
+        if len(hashes) > 1:
+            log.warning(f"{topic}: publishers disagree on the type hash {hashes}; storing {hashes[0]}")
+        try:
+            self._writer.add_topic(topic, type_name,
+                                   qos_profiles=[_bag_qos(p.qos_profile) for p in publishers],
+                                   type_hash=hashes[0])
+        except SchemaNotFoundError as exc:
+            log.error(f"{topic}: {exc}; not recorded")
+            return
+        stats = _TopicStats(topic, type_name, has_header_and_sample(type_name))
+        qos = self._request_qos(publishers)
+        callback = self._make_callback(stats, msg_type)
+        # Two event handlers only (no default incompatible_type one): each is a waitable
+        # the executor polls on every wait, i.e. per message.
+        events = SubscriptionEventCallbacks(
+            message_lost=stats.on_message_lost,
+            incompatible_qos=lambda info, t=topic: self.get_logger().warning(
+                f"{t}: a publisher's QoS is incompatible with the recorder's "
+                f"({info.last_policy_kind}); its messages are not recorded"),
+            use_default_callbacks=False)
+        try:
+            sub = self.create_subscription(msg_type, topic, callback, qos, raw=True,
+                                           event_callbacks=events)
+        except UnsupportedEventTypeError:
+            stats.lost_supported = False
+            log.warning(f"{topic}: the RMW has no message_lost event; QoS losses are not counted")
+            sub = self.create_subscription(msg_type, topic, callback, qos, raw=True)
+        stats.subscription = sub
+        self._stats[topic] = stats
+        log.info(f"{topic}: recording {type_name} ({qos.reliability.short_key}, "
+                 f"{qos.durability.short_key}, keep last {qos.depth}; "
+                 f"{len(publishers)} publisher(s))")
+
+    def _make_callback(self, stats: _TopicStats, msg_type):
+        """The subscription callback: one append and two counters per message.
+
+        Besides the message the executor hands over, it takes (without waiting) up to
+        :data:`DRAIN_MAX` more already queued: a batch costs one executor wait.
+        """
+        add = self._writer.add
+        topic = stats.topic
+        if self._sim_time:
+            now = self.get_clock().now
+
+            def log_time(info) -> int:
+                return now().nanoseconds
+        else:
+            # The node clock is the system clock: use the middleware's reception
+            # stamp (system clock, taken when the sample arrived, before any queueing).
+            def log_time(info) -> int:
+                return info["received_timestamp"] or time.time_ns()
+
+        if stats.has_sample:
+            def record(data, info):
+                add(topic, log_time(info), data, info["source_timestamp"],
+                    (info["publication_sequence_number"] or 0) & _U32)
+                stats.count += 1
+                sample = sample_from_cdr(data)
+                last = stats.last_sample
+                if last is None:
+                    stats.first_sample = sample
+                elif sample > last + 1:
+                    stats.gaps += sample - last - 1
+                stats.last_sample = sample
+        else:
+            def record(data, info):
+                add(topic, log_time(info), data, info["source_timestamp"],
+                    (info["publication_sequence_number"] or 0) & _U32)
+                stats.count += 1
+
+        def on_message(data, info):
+            record(data, info)
+            handle = stats.subscription.handle
+            with handle:
+                for _ in range(DRAIN_MAX):
+                    taken = handle.take_message(msg_type, True)
+                    if taken is None:
+                        break
+                    record(*taken)
+        return on_message
+
+    # -- status and end ----------------------------------------------------------------
+    def _on_status_timer(self) -> None:
+        now = time.monotonic()
+        total = sum(s.count for s in self._stats.values())
+        then, before = self._last_status
+        rate = (total - before) / max(now - then, 1e-9)
+        self._last_status = (now, total)
+        missed = sum(s.gaps for s in self._stats.values())
+        lost = sum(s.lost for s in self._stats.values())
+        waiting = f"; waiting for {', '.join(self._waiting)}" if self._waiting else ""
+        self.get_logger().info(
+            f"{total} messages on {len(self._stats)} topic(s), {rate:.0f} msg/s, "
+            f"{missed} missed (gaps), {lost} lost (QoS){waiting}",
+            throttle_duration_sec=STATUS_PERIOD)
+
+    def summary_lines(self) -> list[str]:
+        lines = [self._stats[t].summary() for t in self._topics if t in self._stats]
+        lines += [f"{t}: 0 messages, not subscribed (no publisher seen)" for t in self._waiting]
+        return lines
+
+    def close(self, logger=None) -> None:
+        """Log the summary, write the counts and close the file (idempotent)."""
+        if self._writer.closed:
+            return
+        log = logger or self.get_logger()
+        try:
+            lines = self.summary_lines()
+            for line in lines:
+                log.info(line)
+            record = {t: s.as_metadata() for t, s in self._stats.items()}
+            record["summary"] = "\n".join(lines)
+            record["stop"] = self.stop_reason
+            record["duration_s"] = f"{time.monotonic() - self._t0:.3f}"
+            self._writer.add_metadata(RECORDING_METADATA, record)
+        finally:
+            self._writer.close()
+        log.info(f"closed {self._path} ({sum(self._writer.message_counts.values())} messages)")
+
+
+def spin_batched(executor: SingleThreadedExecutor, pause: float) -> None:
+    """``executor.spin()``, with a ``pause`` (s) after each callback.
+
+    A wait of the rclpy executor costs ~0.1 ms of Python whatever it returns; woken
+    per message, 5 kHz of messages take half a core. Pausing lets the messages queue
+    in the middleware (the subscriptions keep ``queue_depth``; the publishers'
+    history is released as soon as the middleware has the sample), and each callback
+    then takes its whole queue: one wait per batch. Returns when the context is shut
+    down (``ExternalShutdownException`` from ``spin_once``).
+    """
+    context = executor.context
+    while context.ok():
+        executor.spin_once(timeout_sec=GRAPH_PERIOD)
+        if pause > 0.0:
+            time.sleep(pause)
+
+
+_SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+_received: list[str] = []
+
+
+def _note_signal(signum, _frame) -> None:
+    """Python-level handler: rclpy's C handler chains to it; it only notes the signal."""
+    _received.append(_SIGNAL_NAMES.get(signum, str(signum)))
+
+
+def main(args=None):
+    # Installed first, so that rclpy's handlers (both signals) chain to these instead of
+    # to Python's default SIGINT handler, which would raise KeyboardInterrupt anywhere.
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _note_signal)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
+    logger = rclpy.logging.get_logger(NODE_NAME)
+    node = None
+    status = 0
+    try:
+        node = BagRecorder()
+        executor = SingleThreadedExecutor()  # EventsExecutor refuses (data, info) callbacks
+        executor.add_node(node)
+        spin_batched(executor, node.batch_pause)
+    except ParameterError as exc:
+        logger.error(f"invalid parameter {exc}")
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # a signal: the normal end of a recording
+    except BaseException:
+        if node is not None:
+            node.stop_reason = "exception"
+        raise  # after the finally clause has closed the file
+    finally:
+        if node is not None:
+            if _received:
+                node.stop_reason = _received[0]
+            try:
+                # First: with the node gone its logger no longer tries /rosout, whose
+                # publisher died with the context ("Failed to publish log message").
+                node.destroy_node()
+            finally:
+                node.close(logger)
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,349 @@
+"""The ``bag_recorder`` node as a process, fed by real publishers in this test process.
+
+Each recorder runs as ``.venv/bin/bag_recorder`` with the environment conftest.py set
+(LOCALHOST discovery, a domain of this run). The test publishes only after the
+recorder's subscription has matched (``get_subscription_count() > 0``), so every
+count must be exact.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+import yaml
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from hosm_ros_msgs.msg import ActuatorState, ValveCommand
+from mcap.reader import make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.highlevel import AnyReader
+from rosgraph_msgs.msg import Clock
+
+from hosm_ros import qos
+from hosm_ros.bag import BagReadError, read_bag, read_metadata, sample_from_cdr, signals_from_bag
+
+RECORDER = Path(sys.prefix) / 'bin' / 'bag_recorder'
+MATCH_TIMEOUT = 20.0  # s, recorder start (~1-2 s) plus its 0.5 s graph poll, on a busy machine
+STOP_TIMEOUT = 20.0  # s, SIGINT/SIGTERM to exit
+PERIOD = 0.001  # s, 1 kHz
+SETTINGS = {'mode': 'siso', 'mass': 32, 'note': 'bench 1'}
+
+
+@pytest.fixture(scope='module')
+def node():
+    """A node of this process on its own context (no signal handlers of rclpy here)."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    n = rclpy.create_node('test_bag_recorder', context=context)
+    yield n
+    n.destroy_node()
+    rclpy.shutdown(context=context)
+
+
+class Recorder:
+    """A ``bag_recorder`` process writing ``path``; its log (stdout + stderr) in a file."""
+
+    def __init__(self, tmp_path, env, *ros_args, path=None):
+        self.path = path or tmp_path / 'x.mcap'
+        self.log_path = tmp_path / f'recorder_{os.getpid()}_{time.monotonic_ns()}.log'
+        self._log = open(self.log_path, 'wb')
+        args = [str(RECORDER), '--ros-args', '-p', f'path:={self.path}', *ros_args]
+        self.proc = subprocess.Popen(args, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+
+    def stop(self, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self._log.close()
+
+    @property
+    def log(self):
+        return self.log_path.read_text(errors='replace')
+
+
+def wait_matched(node, publishers, recorder):
+    deadline = time.monotonic() + MATCH_TIMEOUT
+    while any(p.get_subscription_count() == 0 for p in publishers):
+        assert recorder.proc.poll() is None, f'recorder exited early:\n{recorder.log}'
+        assert time.monotonic() < deadline, f'recorder never subscribed:\n{recorder.log}'
+        time.sleep(0.05)
+
+
+def publish_at_1khz(samples, tick):
+    """Call ``tick(k)`` for each k, paced at 1 kHz on the wall clock."""
+    start = time.perf_counter()
+    for i, k in enumerate(samples):
+        delay = start + i * PERIOD - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        tick(k)
+
+
+def stamped(cls, k, **fields):
+    msg = cls(sample=k, **fields)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+    msg.header.frame_id = 'actuator'
+    return msg
+
+
+def read_with_mcap(path):
+    out = {}
+    with open(path, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
+            out.setdefault(channel.topic, []).append((message, decoded))
+    return summary, out
+
+
+# --- a recording, start to end -----------------------------------------------------
+
+@pytest.fixture(scope='module')
+def recording(node, tmp_path_factory):
+    """2 s of state and command at 1 kHz, 5 state samples left out, one diagnostics message."""
+    tmp = tmp_path_factory.mktemp('rec')
+    env = dict(os.environ)
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    recorder = Recorder(tmp, env, '-p', f"settings:='{json.dumps(SETTINGS)}'")
+    state_pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
+    command_pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
+    diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', QoSProfile(depth=10))
+    try:
+        wait_matched(node, [state_pub, command_pub, diag_pub], recorder)
+        hole = set(range(1000, 1005))
+        sent_states, sent_commands = [], []
+
+        def tick(k):  # state k, then the command answering it
+            if k not in hole:
+                sent_states.append(stamped(ActuatorState, k, position=k * 1e-4,
+                                           pressure_p=3e5 + k))
+                state_pub.publish(sent_states[-1])
+            sent_commands.append(stamped(ValveCommand, k, u_p=k * 1e-3, u_n=-k * 1e-3))
+            command_pub.publish(sent_commands[-1])
+
+        publish_at_1khz(range(2000), tick)
+        diag = DiagnosticArray(status=[DiagnosticStatus(
+            level=DiagnosticStatus.WARN, name='bag_recorder test', message='hello',
+            hardware_id='bench', values=[KeyValue(key='run', value='1')])])
+        diag_pub.publish(diag)
+        hashes = {t: str(node.get_publishers_info_by_topic(t)[0].topic_type_hash)
+                  for t in ('/actuator/state', '/actuator/command', '/diagnostics')}
+        time.sleep(0.5)  # let the last messages arrive
+        rc = recorder.stop(signal.SIGINT)
+    finally:
+        recorder.stop(signal.SIGKILL, timeout=5)
+        for p in (state_pub, command_pub, diag_pub):
+            node.destroy_publisher(p)
+    return dict(rc=rc, path=recorder.path, log=recorder.log, states=sent_states,
+                commands=sent_commands, diag=diag, hole=hole, hashes=hashes)
+
+
+def test_sigint_ends_with_status_0_and_a_valid_file(recording):
+    assert recording['rc'] == 0, recording['log']
+    summary, _ = read_with_mcap(recording['path'])
+    assert summary is not None and summary.statistics is not None
+
+
+def test_every_message_published_is_recorded_once_in_order(recording):
+    summary, got = read_with_mcap(recording['path'])
+    states = [d for _, d in got['/actuator/state']]
+    commands = [d for _, d in got['/actuator/command']]
+    assert [m.sample for m in states] == [m.sample for m in recording['states']]
+    assert len(states) == 1995
+    assert sorted(m.sample for m in commands) == list(range(2000))
+    assert [(m.position, m.pressure_p) for m in states] == [
+        (m.position, m.pressure_p) for m in recording['states']]
+    assert len(got['/diagnostics']) == 1
+    status = got['/diagnostics'][0][1].status[0]
+    assert (status.level, status.name, status.values[0].value) == (1, 'bag_recorder test', '1')
+    counts = {summary.channels[c].topic: n
+              for c, n in summary.statistics.channel_message_counts.items()}
+    assert counts == {'/actuator/state': 1995, '/actuator/command': 2000, '/diagnostics': 1}
+
+
+def test_times_are_reception_and_source(recording):
+    _, got = read_with_mcap(recording['path'])
+    for message, decoded in got['/actuator/state']:
+        stamp = decoded.header.stamp.sec * 1_000_000_000 + decoded.header.stamp.nanosec
+        # header stamp (before publish) <= source time <= receive time, all system clock
+        assert 0 <= message.publish_time - stamp < 1_000_000_000
+        assert 0 <= message.log_time - message.publish_time < 1_000_000_000
+
+
+def test_rosbags_reads_the_recording(recording):
+    with AnyReader([recording['path']]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts == {'/actuator/state': 1995, '/actuator/command': 2000, '/diagnostics': 1}
+        conn = [c for c in reader.connections if c.topic == '/actuator/command']
+        samples = [reader.deserialize(raw, c.msgtype).sample
+                   for c, _, raw in reader.messages(connections=conn)]
+    assert sorted(samples) == list(range(2000))
+
+
+def test_channels_carry_the_publishers_qos_and_type_hash(recording):
+    with open(recording['path'], 'rb') as f:
+        summary = make_reader(f).get_summary()
+    channels = {c.topic: c for c in summary.channels.values()}
+    for topic, expected_qos in (('/actuator/state', qos.STATE), ('/actuator/command', qos.COMMAND)):
+        offers = yaml.safe_load(channels[topic].metadata['offered_qos_profiles'])
+        assert len(offers) == 1
+        assert offers[0]['reliability'] == expected_qos.reliability.short_key == 'reliable'
+        assert offers[0]['durability'] == expected_qos.durability.short_key
+        assert set(offers[0]) == {'history', 'depth', 'reliability', 'durability', 'deadline',
+                                  'lifespan', 'liveliness', 'liveliness_lease_duration',
+                                  'avoid_ros_namespace_conventions'}
+    for topic, type_hash in recording['hashes'].items():
+        assert channels[topic].metadata['topic_type_hash'] == type_hash
+        assert type_hash.startswith('RIHS01_')
+
+
+def test_settings_and_counts_are_stored_as_metadata(recording):
+    meta = read_metadata(recording['path'])
+    assert meta['hosm_ros'] == {'mode': 'siso', 'mass': '32', 'note': 'bench 1'}
+    counts = {t: json.loads(v) for t, v in meta['hosm_ros_recording'].items() if t.startswith('/')}
+    assert counts['/actuator/state']['messages'] == 1995
+    assert counts['/actuator/state']['missed_gaps'] == len(recording['hole'])
+    assert counts['/actuator/command']['missed_gaps'] == 0
+    assert counts['/diagnostics']['missed_gaps'] is None  # no sample field to count gaps on
+    assert meta['hosm_ros_recording']['stop'] == 'SIGINT'
+    info = yaml.safe_load(meta['rosbag2']['serialized_metadata'])['rosbag2_bagfile_information']
+    assert info['message_count'] == 1995 + 2000 + 1
+
+
+def test_summary_line_per_topic_in_the_log(recording):
+    log = recording['log']
+    assert re.search(r'/actuator/state: 1995 messages, 5 missed \(gaps\), 0 lost \(QoS\)', log), log
+    assert re.search(r'/actuator/command: 2000 messages, 0 missed \(gaps\), 0 lost \(QoS\)', log), log
+    assert re.search(r'/diagnostics: 1 messages, n/a missed \(gaps\), 0 lost \(QoS\)', log), log
+    assert re.search(r'/clock: 0 messages, not subscribed', log), log
+    assert 'Failed to publish log message' not in log
+
+
+def test_signals_from_the_recording(recording):
+    s = signals_from_bag(recording['path'])
+    assert s['missing_commands'] == 0  # the 5 left-out states have no state to drop
+    assert len(s['t']) == 1995 and 1000 not in s['sample']
+    assert s['u_p'].tolist() == [k * 1e-3 for k in s['sample']]
+
+
+# --- other ends ----------------------------------------------------------------------
+
+def test_sigterm_closes_the_file_and_best_effort_clock_is_matched(node, tmp_path):
+    recorder = Recorder(tmp_path, dict(os.environ), '-p', 'topics:=[/actuator/state, /clock]')
+    pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
+    # What simulators usually offer on /clock: a reliable request would never match it.
+    clock_pub = node.create_publisher(Clock, '/clock', QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    try:
+        wait_matched(node, [pub, clock_pub], recorder)
+        publish_at_1khz(range(300), lambda k: pub.publish(stamped(ActuatorState, k)))
+        for k in range(50):
+            clock_pub.publish(Clock(clock=Time(sec=k)))
+            time.sleep(0.01)
+        time.sleep(0.3)
+        rc = recorder.stop(signal.SIGTERM)
+    finally:
+        recorder.stop(signal.SIGKILL, timeout=5)
+        node.destroy_publisher(pub)
+        node.destroy_publisher(clock_pub)
+    assert rc == 0, recorder.log
+    with open(recorder.path, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    counts = {summary.channels[c].topic: n
+              for c, n in summary.statistics.channel_message_counts.items()}
+    assert counts == {'/actuator/state': 300, '/clock': 50}
+    clock = [c for c in summary.channels.values() if c.topic == '/clock'][0]
+    assert yaml.safe_load(clock.metadata['offered_qos_profiles'])[0]['reliability'] == 'best_effort'
+    assert '/clock: recording rosgraph_msgs/msg/Clock (best_effort' in recorder.log
+    assert read_metadata(recorder.path)['hosm_ros_recording']['stop'] == 'SIGTERM'
+    assert '/actuator/state: 300 messages, 0 missed (gaps)' in recorder.log
+
+
+def test_exception_in_a_callback_still_leaves_a_valid_file(node, tmp_path):
+    """A callback that raises ends the process (status 1) with the file closed."""
+    path = tmp_path / 'crash.mcap'
+    boom = ('import sys, hosm_ros.nodes.bag_recorder as r\n'
+            'def broken(data):\n'
+            '    raise RuntimeError("boom in callback")\n'
+            'r.sample_from_cdr = broken\n'
+            f'sys.exit(r.main(["bag_recorder", "--ros-args", "-p", "path:={path}",'
+            ' "-p", "topics:=[/actuator/state]"]))\n')
+    log = open(tmp_path / 'crash.log', 'wb')
+    proc = subprocess.Popen([sys.executable, '-c', boom], env=dict(os.environ), stdout=log,
+                            stderr=subprocess.STDOUT)
+    pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
+    try:
+        deadline = time.monotonic() + MATCH_TIMEOUT
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pub.publish(stamped(ActuatorState, 7))
+        rc = proc.wait(timeout=STOP_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        log.close()
+        node.destroy_publisher(pub)
+    text = (tmp_path / 'crash.log').read_text()
+    assert rc == 1 and 'boom in callback' in text, text
+    with open(path, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.message_count == 1  # written before the counter raised
+    assert read_metadata(path)['hosm_ros_recording']['stop'] == 'exception'
+
+
+def test_sigkill_leaves_the_closed_chunks_readable(node, tmp_path):
+    recorder = Recorder(tmp_path, dict(os.environ), '-p', 'topics:=[/actuator/state]')
+    pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
+    try:
+        wait_matched(node, [pub], recorder)
+        publish_at_1khz(range(1200), lambda k: pub.publish(stamped(ActuatorState, k)))
+        time.sleep(0.3)
+        recorder.proc.kill()
+        recorder.proc.wait(timeout=10)
+    finally:
+        recorder.stop(signal.SIGKILL, timeout=5)
+        node.destroy_publisher(pub)
+    with pytest.raises(BagReadError):
+        read_bag(recorder.path)
+    samples = []
+    with open(recorder.path, 'rb') as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Message):
+                    samples.append(sample_from_cdr(record.data))
+        except Exception:  # the chunk open at the kill is cut short
+            pass
+    # Chunks close at 32 KiB (~330 of these messages) or 1 s: only the open one is lost.
+    assert len(samples) >= 800 and samples == list(range(len(samples)))
+    recovered = read_bag(recorder.path, recover=True)['/actuator/state']
+    assert [m.sample for m in recovered] == samples
+
+
+@pytest.mark.parametrize('args, name', [
+    (['-p', 'queue_depth:=0'], 'queue_depth'),
+    (['-p', 'path:=/nonexistent_dir/x.mcap'], 'path'),
+    (['-p', "settings:='[1, 2]'"], 'settings'),
+])
+def test_bad_parameter_exits_2_naming_it(tmp_path, args, name):
+    result = subprocess.run([str(RECORDER), '--ros-args', '-p', f'path:={tmp_path}/y.mcap', *args],
+                            env=dict(os.environ), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert re.search(rf'invalid parameter {name}: ', result.stderr), result.stderr
+    assert not (tmp_path / 'y.mcap').exists()
