@@ -65,7 +65,7 @@ unexport COLCON_PREFIX_PATH RMW_IMPLEMENTATION ROS_LOCALHOST_ONLY
 help:
 	@echo 'make test    set up (first time: a few minutes), then run the test suite'
 	@echo '             (PYTEST_ARGS="test/test_packaging.py -x" to choose)'
-	@echo 'make demo    set up, then simulate the SISO and the MIMO controller (hosm-sim)'
+	@echo 'make demo    set up, then run the ROS graph in real time for one cycle and analyse its bag'
 	@echo 'make bench   set up, then run the benchmark (python -m hosm_ros.bench)'
 	@echo 'make gains   regenerate the gain tables in config/ (hosm-gains)'
 	@echo 'make venv    set up only: .venv, the hosm_ros_msgs build, hosm_ros (editable)'
@@ -77,10 +77,13 @@ test: venv
 	@echo "make test: ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"
 	$(VENV_PY) -m pytest -q $(PYTEST_ARGS)
 
+# The product: the four nodes in real time for one Figure 2 cycle, recorded, then the
+# metrics and the loop's health computed from the bag. `make demo DEMO_ARGS="--mode mimo"`.
+DEMO_BAG ?= bags/demo-$(shell date +%Y%m%d-%H%M%S).mcap
 demo: venv
 	@echo "make demo: ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"
-	$(VENV)/bin/hosm-sim --mode siso $(DEMO_ARGS)
-	$(VENV)/bin/hosm-sim --mode mimo $(DEMO_ARGS)
+	$(VENV)/bin/hosm-bringup --mode siso --timing realtime --bag $(DEMO_BAG) $(DEMO_ARGS)
+	$(VENV)/bin/hosm-analyze $(DEMO_BAG)
 
 bench: venv
 	$(VENV_PY) -m hosm_ros.bench $(BENCH_ARGS)

@@ -26,7 +26,7 @@ the ``sample`` counter every message carries (a gap of n means n - 1 missed).
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["STATE", "STATE_LATEST", "COMMAND", "REFERENCE", "STATUS", "TRUTH", "CLOCK", "RECORD"]
+__all__ = ["STATE", "STATE_LATEST", "COMMAND", "REFERENCE", "STATUS", "TRUTH", "CLOCK"]
 
 
 def _reliable(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -> QoSProfile:
@@ -70,7 +70,5 @@ TRUTH = _reliable(10)
 # publisher serves (reliable offered, best effort requested is compatible).
 CLOCK = _reliable(1)
 
-# Subscriptions of a recorder that must not lose a sample while it falls behind
-# a lock-step run (which goes as fast as the CPU allows): a deep queue absorbs
-# the lag; the publishers' depth 10 only has to cover the transport.
-RECORD = _reliable(10000)
+# (The bag recorder adapts its requests to the publishers' offers, as rosbag2
+# does, with a deep queue of its own: parameter queue_depth.)

@@ -1,0 +1,172 @@
+"""``make bench``: the stack's floor and the real-time graph, measured in one run.
+
+1. **Floor**: a bare rclpy ping-pong at 1 kHz between two processes, with the
+   graph's own message types and QoS (``ActuatorState`` out, ``ValveCommand``
+   back): rate, losses and round-trip p50/p99/max. Nothing of hosm_ros runs,
+   so this is what rclpy on this machine can do.
+2. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
+   the bag's loop health and tracking next to a lock-step run of the same
+   settings (the deterministic reference).
+
+Figures are printed, never asserted: these machines are shared and noisy, so
+compare the graph with the floor measured in the same run.
+
+Usage: ``python -m hosm_ros.bench [--duration S] [--skip-graph]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "ping_pong"]
+
+PERIOD = 1e-3  # s, the loop's sampling period
+
+
+def _pong() -> int:
+    """Echo every ActuatorState as a ValveCommand with the same sample and stamp."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from hosm_ros_msgs.msg import ActuatorState, ValveCommand
+
+    from . import qos
+
+    rclpy.init()
+    node = rclpy.create_node("hosm_bench_pong")
+    pub = node.create_publisher(ValveCommand, "bench/command", qos.COMMAND)
+
+    def echo(msg: ActuatorState) -> None:
+        out = ValveCommand()
+        out.header = msg.header
+        out.sample = msg.sample
+        pub.publish(out)
+
+    node.create_subscription(ActuatorState, "bench/state", echo, qos.STATE_LATEST)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def ping_pong(duration: float) -> dict:
+    """Run the ping side here and the pong in a subprocess; return the figures."""
+    import rclpy
+
+    from hosm_ros_msgs.msg import ActuatorState, ValveCommand
+
+    from . import qos
+
+    pong = subprocess.Popen([sys.executable, "-m", "hosm_ros.bench", "--pong"], start_new_session=True)
+    rclpy.init()
+    node = rclpy.create_node("hosm_bench_ping")
+    sent: dict[int, float] = {}
+    rtt: list[float] = []
+
+    def back(msg: ValveCommand) -> None:
+        t_sent = sent.pop(msg.sample, None)
+        if t_sent is not None:
+            rtt.append(time.perf_counter() - t_sent)
+
+    pub = node.create_publisher(ActuatorState, "bench/state", qos.STATE)
+    node.create_subscription(ValveCommand, "bench/command", back, qos.COMMAND)
+    try:
+        deadline = time.monotonic() + 20.0
+        while pub.get_subscription_count() == 0 or node.count_publishers("bench/command") == 0:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if time.monotonic() > deadline:
+                raise RuntimeError("bench: the pong process never connected")
+        msg = ActuatorState()
+        n = int(duration / PERIOD)
+        start = time.perf_counter()
+        ticks = []
+        for k in range(n):
+            target = start + k * PERIOD
+            while True:
+                now = time.perf_counter()
+                if now >= target:
+                    break
+                rclpy.spin_once(node, timeout_sec=min(target - now, 2e-4))
+            msg.sample = k
+            sent[k] = time.perf_counter()
+            ticks.append(sent[k])
+            pub.publish(msg)
+            rclpy.spin_once(node, timeout_sec=0)
+        end = time.perf_counter() + 0.2
+        while time.perf_counter() < end:
+            rclpy.spin_once(node, timeout_sec=0.01)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        pong.send_signal(2)
+        pong.wait(timeout=10)
+    r = np.array(rtt)
+    return {
+        "samples": n,
+        "rate_hz": (n - 1) / (ticks[-1] - ticks[0]),
+        "lost": n - r.size,
+        "answered_within_period": float(np.mean(r <= PERIOD)) * r.size / n,
+        "rtt_p50_ms": float(np.percentile(r, 50)) * 1e3,
+        "rtt_p99_ms": float(np.percentile(r, 99)) * 1e3,
+        "rtt_max_ms": float(np.max(r)) * 1e3,
+    }
+
+
+def _graph(timing: str, duration: float | None, bag: Path) -> dict:
+    cmd = [sys.executable, "-m", "hosm_ros.bringup", "--mode", "siso", "--timing", timing, "--bag", str(bag)]
+    if duration is not None:
+        cmd += ["--duration", str(duration)]
+    started = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    wall = time.perf_counter() - started
+    from .analysis import analyze_bag
+
+    return {"wall_s": wall, "analysis": analyze_bag(bag)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
+    ap.add_argument("--skip-graph", action="store_true", help="only the ping-pong floor")
+    ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.pong:
+        return _pong()
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    floor = ping_pong(args.duration)
+    print(f"floor: bare rclpy ping-pong, {floor['samples']} samples at {floor['rate_hz']:.1f} Hz")
+    print(
+        f"  lost {floor['lost']}, answered within 1 ms {100 * floor['answered_within_period']:.2f} %, "
+        f"round trip p50 {floor['rtt_p50_ms']:.3f} ms, p99 {floor['rtt_p99_ms']:.3f} ms, "
+        f"max {floor['rtt_max_ms']:.3f} ms"
+    )
+    if args.skip_graph:
+        return 0
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = {}
+        for timing in ("lockstep", "realtime"):
+            rows[timing] = _graph(timing, None, Path(tmp) / f"{timing}.mcap")
+    from .cli.analyze import format_report
+
+    print("graph: one Figure 2 cycle, SISO, 32 kg")
+    print(format_report([(name, row["analysis"]) for name, row in rows.items()]))
+    lock, real = (rows[t]["analysis"].metrics for t in ("lockstep", "realtime"))
+    print(f"real-time max error / lock-step max error = {real.max_error_m / lock.max_error_m:.2f}")
+    print(f"lock-step run: {lock.duration_s / rows['lockstep']['wall_s']:.2f} x real time (wall clock, bring-up included)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

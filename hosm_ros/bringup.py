@@ -1,0 +1,466 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``hosm-bringup``: run the whole graph (simulator, controller, reference, recorder).
+
+Examples
+--------
+::
+
+    hosm-bringup --mode siso --timing lockstep --bag bags/siso.mcap   # = hosm-sim, recorded
+    hosm-bringup --mode mimo --timing realtime --duration 6.05 --bag bags/mimo-rt.mcap
+    hosm-bringup --timing realtime --duration 3 --no-bag --mass 17
+
+What it does
+    Starts the four nodes as separate processes (the console scripts beside this
+    Python, else ``python -m hosm_ros.nodes.<name>``), each in a session and
+    process group of its own, with ``--ros-args --params-file FILE`` plus the
+    run's overrides, on this machine only (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``)
+    and on ``ROS_DOMAIN_ID`` (inherited, else chosen and printed).
+
+    Order: recorder, controller and reference first; once a graph query shows
+    their endpoints (the controller subscribed to ``/actuator/state`` and
+    ``/reference``, the recorder to the topics that have publishers), the
+    simulator, which itself waits for its subscribers (controller and recorder)
+    and a command publisher before sample 0. In lock-step every node but the
+    simulator runs on ``use_sim_time``; the simulator is the clock.
+
+    While it runs: one progress line on stderr (sample, simulated time, speed),
+    from the simulator's progress log; node warnings and errors are echoed, and
+    every line of every node goes to the log file (beside the bag).
+
+    The end: the simulator exits by itself after ``--duration`` (default: the
+    task's duration, from the parameter file); bring-up then stops the
+    controller and the reference (SIGINT to their process groups), gives the
+    recorder :data:`DRAIN_TIME` to write what it still holds, stops it, and
+    SIGKILLs whatever has not exited :data:`STOP_TIMEOUT` after its SIGINT.
+    Ctrl-C does the same at once.
+
+Exit status: 0 if every node exited cleanly; 2 if a node refused its
+parameters; 1 for any other failure (a node that died, a graph that did not
+connect within ``--graph-timeout``); 130 after Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .core.errors import HosmError, ParameterError
+from .core.plant import PlantParams
+from .core.trajectory import Trajectory, TrajectoryParams
+from .paths import config_file
+
+__all__ = ["main", "build_parser", "NODES"]
+
+NODES = ("bag_recorder", "controller", "reference", "plant_simulator")  # start order
+GRAPH_TIMEOUT = 60.0  # s, default: controller, reference and recorder up, with endpoints
+GRAPH_POLL = 0.1  # s
+SIM_GRAPH_TIMEOUT = 60.0  # s, the simulator's own wait for its subscribers
+SETTLE_TIME = 0.5  # s, the simulator's wait once connected (recorder's later subscriptions)
+PROGRESS_PERIOD = 0.5  # s, the simulator's progress log and the progress line
+RT_PRIORITY = 40  # realtime: SCHED_FIFO priority of simulator and controller (root only)
+DRAIN_TIME = 1.0  # s, after the simulator's end, before the recorder is stopped
+STOP_TIMEOUT = 10.0  # s, from SIGINT to SIGKILL
+NON_TTY_PROGRESS = 5.0  # s, progress line period when stderr is not a terminal
+DOMAIN_ID_RANGE = (1, 100)  # chosen ROS_DOMAIN_ID (Fast DDS accepts 0-101 on Linux)
+
+_PROGRESS = re.compile(r"progress sample=(\d+)(?:/(\d+))? t=([0-9.]+) s rate=(\d+)")
+_ECHO = re.compile(r"\[(WARN|WARNING|ERROR|FATAL)\]|summary|Traceback|Error|closed ")
+
+
+@dataclass
+class Child:
+    """One node process and what bring-up knows of it."""
+
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    signalled: bool = False  # we sent SIGINT: a non-zero exit then is ours
+    lines: list[str] = field(default_factory=list)  # last lines, for error reports
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hosm-bringup", description=__doc__.split("\n")[0])
+    ap.add_argument("--mode", choices=("siso", "mimo"), default="siso", help="controller (eqs 31-32 or 34-42)")
+    ap.add_argument("--timing", choices=("lockstep", "realtime"), default="realtime",
+                    help="lockstep: simulated time, as fast as the CPU allows, = hosm-sim; realtime: wall clock")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="s of simulated time (default: the task's, from the parameter file)")
+    ap.add_argument("--bag", default=None, help="MCAP file to record (default bags/<mode>-<timing>-<time>.mcap)")
+    ap.add_argument("--no-bag", action="store_true", help="do not start the recorder")
+    ap.add_argument("--params", default="hosm.yaml", help="parameter file (default: hosm_ros' config/hosm.yaml)")
+    ap.add_argument("--seed", type=int, default=None, help="sensor noise seed of the simulator")
+    ap.add_argument("--mass", type=float, default=None, help="moving mass, kg (Table 1: 17-47; default 32)")
+    ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY,
+                    help=f"realtime: SCHED_FIFO priority of simulator and controller, 0 = off (default {RT_PRIORITY})")
+    ap.add_argument("--graph-timeout", type=float, default=GRAPH_TIMEOUT,
+                    help=f"s to wait for the nodes to connect (default {GRAPH_TIMEOUT:g})")
+    ap.add_argument("--log", default=None, help="log file of the nodes' output (default: beside the bag)")
+    return ap
+
+
+# -- set-up ---------------------------------------------------------------------------
+def _load_params(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ParameterError("--params", f"cannot read {str(path)!r}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ParameterError("--params", f"{str(path)!r} is not a ROS parameter file")
+    return data
+
+
+def _section(params: dict, node: str) -> dict:
+    for key in (node, "/" + node, "/**"):
+        entry = params.get(key)
+        if isinstance(entry, dict) and isinstance(entry.get("ros__parameters"), dict):
+            return entry["ros__parameters"]
+    return {}
+
+
+def task_duration(params: dict) -> float:
+    """s: the reference node's task plus its start delay, as the parameter file sets them."""
+    ref = _section(params, "reference")
+    fields = {f: ref[f] for f in ("y_low", "y_high", "v_max", "a_max", "rest_initial", "rest_middle",
+                                   "rest_final", "cycles", "p_center", "kappa") if f in ref}
+    return Trajectory(TrajectoryParams(**fields)).duration + float(ref.get("start_delay", 0.0))
+
+
+def _value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return "'" + v.replace("'", "''") + "'" if v == "" or any(c in v for c in " :{}[],#'\"") else v
+    return repr(v)
+
+
+def _command(name: str, params_file: Path, overrides: dict) -> list[str]:
+    exe = Path(sys.executable).parent / name
+    argv = [str(exe)] if exe.is_file() and os.access(exe, os.X_OK) else [sys.executable, "-m", f"hosm_ros.nodes.{name}"]
+    argv += ["--ros-args", "--params-file", str(params_file)]
+    for key, value in overrides.items():
+        argv += ["-p", f"{key}:={_value(value)}"]
+    return argv
+
+
+def _environment() -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would override the range
+    if not env.get("ROS_DOMAIN_ID"):
+        lo, hi = DOMAIN_ID_RANGE
+        env["ROS_DOMAIN_ID"] = str(lo + os.getpid() % (hi - lo + 1))
+    if not env.get("AMENT_PREFIX_PATH"):
+        env["AMENT_PREFIX_PATH"] = sys.prefix  # the venv is the ROS prefix
+    env["PYTHONUNBUFFERED"] = "1"
+    env["RCUTILS_COLORIZED_OUTPUT"] = "0"
+    return env
+
+
+# -- the run --------------------------------------------------------------------------
+class Bringup:
+    """Starts, watches and stops the children."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.params_file = config_file(args.params)
+        if not self.params_file.is_file():
+            raise ParameterError("--params", f"no such parameter file: {str(self.params_file)!r}")
+        params = _load_params(self.params_file)
+        if args.duration is not None and not args.duration > 0:
+            raise ParameterError("--duration", f"must be > 0 s, got {args.duration}")
+        if not 0 <= args.rt_priority <= 98:
+            raise ParameterError("--rt-priority", f"must be in [0, 98], got {args.rt_priority}")
+        if args.mass is not None and not args.mass > 0:
+            raise ParameterError("--mass", f"must be > 0 kg, got {args.mass}")
+        self.duration = args.duration if args.duration is not None else task_duration(params)
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        self.bag = None if args.no_bag else Path(args.bag or f"bags/{args.mode}-{args.timing}-{stamp}.mcap")
+        if self.bag is not None:
+            if self.bag.exists():
+                raise ParameterError("--bag", f"{str(self.bag)!r} exists already")
+            self.bag.parent.mkdir(parents=True, exist_ok=True)
+        log = args.log or (str(self.bag.with_suffix(".log")) if self.bag else f"/tmp/hosm-bringup-{stamp}.log")
+        self.log_path = Path(log)
+        self.env = _environment()
+        os.environ.update({k: self.env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID",
+                                                       "AMENT_PREFIX_PATH")})
+        os.environ.pop("ROS_LOCALHOST_ONLY", None)
+        self.children = self._children(params)
+        self._log_lock = threading.Lock()
+        self._progress: tuple | None = None
+        self._stopping = False
+        self._status_line = False
+
+    def _children(self, params: dict) -> dict[str, Child]:
+        a = self.args
+        lockstep = a.timing == "lockstep"
+        sim = {"timing": a.timing, "duration": self.duration,
+               "wait_for_subscribers": 1 if a.no_bag else 2, "graph_timeout": SIM_GRAPH_TIMEOUT,
+               "settle_time": SETTLE_TIME, "progress_period": PROGRESS_PERIOD}
+        if a.seed is not None:
+            sim["seed"] = a.seed
+        if a.mass is not None:
+            sim["mass_factor"] = a.mass / PlantParams.mass_nominal  # as hosm-sim --mass
+        if not lockstep and a.rt_priority:
+            sim["realtime_priority"] = a.rt_priority
+        sim_time = {"use_sim_time": True} if lockstep else {}
+        overrides = {
+            "bag_recorder": {**sim_time},
+            "controller": {"mode": a.mode, **sim_time,
+                           **({} if lockstep or not a.rt_priority else {"realtime_priority": a.rt_priority})},
+            "reference": {**sim_time},
+            "plant_simulator": sim,
+        }
+        if self.bag is not None:
+            plant = _section(params, "plant_simulator")
+            settings = {
+                "mode": a.mode, "timing": a.timing, "duration_s": self.duration,
+                "seed": a.seed if a.seed is not None else plant.get("seed", 0),
+                "mass_kg": a.mass if a.mass is not None else
+                PlantParams.mass_nominal * float(plant.get("mass_factor", 1.0)),
+                "gains_file": _section(params, "controller").get("gains_file", "gains_default.csv"),
+                "params_file": str(self.params_file), "ros_domain_id": self.env["ROS_DOMAIN_ID"],
+                "started": _dt.datetime.now().isoformat(timespec="seconds"),
+            }
+            overrides["bag_recorder"].update(path=str(self.bag), settings=json.dumps(settings))
+        names = [n for n in NODES if not (n == "bag_recorder" and self.bag is None)]
+        return {n: Child(n, _command(n, self.params_file, overrides[n])) for n in names}
+
+    # -- output ------------------------------------------------------------------------
+    def _say(self, text: str) -> None:
+        with self._log_lock:
+            if self._status_line:
+                sys.stderr.write("\r\033[K")
+                self._status_line = False
+            sys.stderr.write(text + "\n")
+            sys.stderr.flush()
+
+    def _status(self, text: str) -> None:
+        with self._log_lock:
+            if sys.stderr.isatty():
+                sys.stderr.write("\r\033[K" + text)
+                self._status_line = True
+            else:
+                sys.stderr.write(text + "\n")
+            sys.stderr.flush()
+
+    def _pump(self, child: Child, log) -> None:
+        for raw in child.proc.stdout:
+            line = raw.rstrip("\n")
+            with self._log_lock:
+                log.write(f"[{child.name}] {line}\n")
+                log.flush()
+            child.lines = (child.lines + [line])[-20:]
+            m = _PROGRESS.search(line)
+            if m:
+                self._progress = (int(m.group(1)), m.group(2), float(m.group(3)), int(m.group(4)))
+            elif _ECHO.search(line):
+                self._say(f"[{child.name}] {line}")
+
+    def _start(self, child: Child, log) -> None:
+        child.proc = subprocess.Popen(
+            child.argv, env=self.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
+        threading.Thread(target=self._pump, args=(child, log), daemon=True).start()
+        with self._log_lock:
+            log.write(f"[bringup] started {child.name} (pid {child.proc.pid}): {' '.join(child.argv)}\n")
+
+    def _failed(self) -> list[Child]:
+        return [c for c in self.children.values()
+                if c.returncode is not None and c.returncode != 0 and not c.signalled]
+
+    # -- graph -------------------------------------------------------------------------
+    def _wait_for_graph(self) -> None:
+        """Until the controller, reference and recorder show their endpoints (rclpy query)."""
+        import rclpy
+        from rclpy.signals import SignalHandlerOptions
+
+        rclpy.init(args=["--ros-args", "--disable-rosout-logs"],
+                   signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("_hosm_bringup", start_parameter_services=False)
+        try:
+            deadline = time.monotonic() + self.args.graph_timeout
+            missing = ["(nothing queried yet)"]
+            while True:
+                missing = self._missing_endpoints(node)
+                if not missing:
+                    return
+                if self._failed():
+                    return  # reported by the caller
+                if time.monotonic() > deadline:
+                    raise HosmError(f"the graph did not connect within {self.args.graph_timeout:g} s "
+                                    f"(ROS_DOMAIN_ID={self.env['ROS_DOMAIN_ID']}); missing: "
+                                    + "; ".join(missing))
+                time.sleep(GRAPH_POLL)
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
+
+    def _missing_endpoints(self, node) -> list[str]:
+        names = {n for n, ns in node.get_node_names_and_namespaces() if ns == "/"}
+        missing = []
+
+        def topics(kind, name):
+            query = (node.get_subscriber_names_and_types_by_node if kind == "sub"
+                     else node.get_publisher_names_and_types_by_node)
+            try:
+                return {t for t, _ in query(name, "/")}
+            except Exception:  # the node vanished between the two queries
+                return set()
+
+        want = {
+            "controller": (("sub", "/actuator/state"), ("sub", "/reference"), ("pub", "/actuator/command"),
+                           ("pub", "/controller/status")),
+            "reference": (("pub", "/reference"),),
+            "bag_recorder": (("sub", "/actuator/command"), ("sub", "/controller/status"), ("sub", "/reference")),
+        }
+        for name, needs in want.items():
+            if name not in self.children:
+                continue
+            if name not in names:
+                missing.append(f"node {name}")
+                continue
+            have = {"sub": topics("sub", name), "pub": topics("pub", name)}
+            for kind, topic in needs:
+                if topic not in have[kind]:
+                    missing.append(f"{name} {'subscribed to' if kind == 'sub' else 'publishing'} {topic}")
+        return missing
+
+    # -- stop --------------------------------------------------------------------------
+    def _interrupt(self, child: Child) -> None:
+        if child.proc is not None and child.returncode is None:
+            child.signalled = True
+            try:
+                os.killpg(child.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+
+    def _reap(self, children: list[Child], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        for child in children:
+            if child.proc is None:
+                continue
+            try:
+                child.proc.wait(timeout=max(deadline - time.monotonic(), 0.0))
+            except subprocess.TimeoutExpired:
+                self._say(f"hosm-bringup: {child.name} did not stop within {timeout:g} s of SIGINT; SIGKILL")
+                try:
+                    os.killpg(child.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                child.proc.wait()
+
+    def stop(self, drain: float = 0.0) -> None:
+        """SIGINT the nodes still running (the recorder last, after ``drain`` s); reap them."""
+        self._stopping = True
+        first = [c for n, c in self.children.items() if n != "bag_recorder"]
+        for child in first:
+            self._interrupt(child)
+        self._reap(first, STOP_TIMEOUT)
+        recorder = self.children.get("bag_recorder")
+        if recorder is not None:
+            if drain > 0 and recorder.returncode is None:
+                time.sleep(drain)
+            self._interrupt(recorder)
+            self._reap([recorder], STOP_TIMEOUT)
+
+    # -- main loop ---------------------------------------------------------------------
+    def run(self) -> int:
+        a = self.args
+        self._say(f"hosm-bringup: {a.mode.upper()}, {a.timing}, {self.duration:g} s, "
+                  f"ROS_DOMAIN_ID={self.env['ROS_DOMAIN_ID']}, parameters {self.params_file}, log {self.log_path}")
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "w") as log:
+            try:
+                return self._run(log)
+            except KeyboardInterrupt:
+                self._say("hosm-bringup: interrupted; stopping the nodes")
+                self.stop()
+                return 130
+            finally:
+                self.stop()
+
+    def _run(self, log) -> int:
+        sim = self.children["plant_simulator"]
+        for name, child in self.children.items():
+            if child is not sim:
+                self._start(child, log)
+        try:
+            self._wait_for_graph()
+        except HosmError as exc:
+            self._say(f"hosm-bringup: error: {exc}")
+            return self._report(1)
+        if self._failed():
+            return self._report(1)
+        start = time.monotonic()
+        self._start(sim, log)
+        last_line = 0.0
+        period = PROGRESS_PERIOD if sys.stderr.isatty() else NON_TTY_PROGRESS
+        while sim.returncode is None:
+            if self._failed():
+                return self._report(1)
+            now = time.monotonic()
+            if self._progress and now - last_line >= period:
+                last_line = now
+                k, total, t, rate = self._progress
+                self._status(f"hosm-bringup: sample {k}" + (f"/{total}" if total else "")
+                             + f", t = {t:.2f} s simulated, {rate} samples/s, {now - start:.1f} s wall")
+            time.sleep(0.1)
+        if sim.returncode != 0:
+            return self._report(1)
+        self.stop(drain=DRAIN_TIME)
+        status = self._report(0)
+        if self.bag is not None:
+            self._say(f"hosm-bringup: bag {self.bag}" + ("" if self.bag.exists() else " (NOT WRITTEN)"))
+        self._say(f"hosm-bringup: log {self.log_path}; done in {time.monotonic() - start:.1f} s")
+        return status
+
+    def _report(self, status: int) -> int:
+        """Stop everything, name every node that failed; the exit status."""
+        self.stop()
+        for child in self.children.values():
+            rc = child.returncode
+            if rc not in (None, 0) and not (child.signalled and rc in (-signal.SIGINT, 130)):
+                self._say(f"hosm-bringup: {child.name} exited with status {rc}; its last lines:")
+                for line in child.lines[-8:]:
+                    self._say(f"    {line}")
+                status = 2 if rc == 2 else max(status, 1)
+        return status
+
+
+def _stop_signal(signum, frame):
+    raise KeyboardInterrupt  # stop the nodes as on Ctrl-C, rather than orphan them
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # Explicitly: a background job starts with SIGINT ignored, and its children would
+    # inherit that (the nodes then ignore our SIGINT until rclpy installs its handler).
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _stop_signal)
+    try:
+        bringup = Bringup(args)
+    except HosmError as exc:
+        print(f"hosm-bringup: error: {exc}", file=sys.stderr)
+        return 2
+    return bringup.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

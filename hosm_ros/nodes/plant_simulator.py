@@ -1,0 +1,456 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``plant_simulator``: the simulated bench behind a hardware driver's topic contract.
+
+Publishes ``hosm_ros_msgs/ActuatorState`` on ``/actuator/state`` once per sampling
+period (stamp = the sample instant, ``sample`` +1 each period) and the ground truth
+``hosm_ros_msgs/PlantTruth`` on ``/plant/truth``; applies the
+``hosm_ros_msgs/ValveCommand`` it receives on ``/actuator/command``. The physics is
+:class:`hosm_ros.core.plant.Plant`, model (1) of Laghrouche et al. (2006).
+
+Timing (parameter ``timing``)
+    ``lockstep``
+        Simulated time, as fast as the CPU allows: publish state k, ``/clock`` =
+        t_k and truth k (the state first: the loop waits on its answer), then wait
+        (at most ``lockstep_timeout`` s of wall time) for the command answering
+        sample k, step the plant with it, k += 1. The
+        samples are t_k = k T from sim time 0, the instants of
+        :func:`hosm_ros.core.closedloop.simulate`, so a lock-step graph reproduces
+        ``hosm-sim`` exactly. A command that does not come in time is counted
+        missing and the previous one is held.
+    ``realtime``
+        Wall clock: sample k at t_k = t_0 + k T (t_0 on the T grid of the system
+        clock), absolute deadlines so that late wake-ups do not accumulate. Each
+        period is integrated in ``substeps`` RK4 steps, and a command applies from
+        the first substep that starts after it arrived (``received_timestamp``):
+        typically 0.4-0.6 ms after the state it answers, as on a bench. The last
+        command is held otherwise. Commands are counted answered in period
+        (arrived before t_k + T), late, or missing; commands for samples older
+        than the one applied are ignored. A sample due more than
+        ``MAX_LAG_PERIODS`` periods ago (the process was descheduled) is skipped
+        rather than published late: the plant integrates on, the ``sample``
+        counter shows the gap. The counts and latencies are logged at the end.
+        ``realtime_priority`` > 0 puts the node on ``SCHED_FIFO`` (root only):
+        on a busy machine a woken normal process may wait milliseconds for a core.
+
+Both wait, before sample 0, until ``/actuator/state`` has ``wait_for_subscribers``
+matched subscriptions and ``/actuator/command`` a publisher (0: no wait), then
+``settle_time`` more. With ``duration`` > 0 the node publishes
+``round(duration / T) + 1`` samples (those of ``hosm-sim --duration``), waits for
+the last answer, logs a summary and exits with status 0.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import replace
+
+import rclpy
+from hosm_ros_msgs.msg import ActuatorState, PlantTruth, ValveCommand
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from hosm_ros import qos
+from hosm_ros.core.errors import HosmError, ParameterError
+from hosm_ros.core.plant import Plant, PlantParams
+from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, freeze_startup_objects, set_realtime_priority
+from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+
+NODE_NAME = "plant_simulator"
+TIMINGS = ("lockstep", "realtime")
+GRAPH_POLL = 0.05  # s, how often the start-up wait looks at the graph
+ACK_TIMEOUT = 2.0  # s, at the end: wait this long for subscribers to acknowledge
+LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
+MAX_LAG_PERIODS = 3  # realtime: a sample due longer ago than this many periods is skipped
+
+_D = PlantParams()
+SPECS = [
+    ParamSpec("timing", str, "realtime", "", "lockstep: simulated time, waits for each command; "
+              "realtime: wall clock 1/T Hz", choices=TIMINGS, read_only=True),
+    ParamSpec("sampling_period", float, _D.sampling_period, "s", "sampling period T", min=1e-5, max=0.1),
+    ParamSpec("substeps", int, _D.substeps, "", "RK4 steps per sampling period", min=1, max=1000),
+    ParamSpec("duration", float, 0.0, "s", "simulated time after which the node exits with status 0 "
+              "(0: run until stopped)", min=0.0, max=1e6),
+    ParamSpec("lockstep_timeout", float, 2.0, "s", "lockstep: wall time to wait for the command "
+              "answering a sample before holding the last one (counted missing)", min=1e-3, max=3600.0),
+    ParamSpec("command_timeout", float, 0.005, "s", "realtime: no new command for longer than this "
+              "is logged (the last one is held)", min=0.0, max=10.0),
+    ParamSpec("wait_for_subscribers", int, 1, "", "subscriptions /actuator/state needs before sample 0 "
+              "(plus a /actuator/command publisher); 0 starts at once", min=0, max=100),
+    ParamSpec("graph_timeout", float, 0.0, "s", "give up (exit 1) if the graph is not connected "
+              "after this long (0: wait forever)", min=0.0, max=3600.0),
+    ParamSpec("settle_time", float, 0.2, "s", "wall time to wait once the graph is connected, "
+              "before sample 0", min=0.0, max=60.0),
+    ParamSpec("realtime_priority", int, 0, "", "realtime: SCHED_FIFO priority of the node's threads "
+              "(0: normal scheduling; needs root or CAP_SYS_NICE)", min=0, max=98, read_only=True),
+    ParamSpec("progress_period", float, 1.0, "s", "wall time between progress log lines "
+              "(0: none)", min=0.0, max=3600.0),
+    # Table 1 multipliers (1 = nominal).
+    ParamSpec("mass_factor", float, _D.mass_factor, "", "moving mass / 32 kg (Table 1: 17-47 kg)",
+              min=0.01, max=100.0),
+    ParamSpec("viscous_factor", float, _D.viscous_factor, "", "viscous friction / 140 N/(m/s) "
+              "(Table 1: 0.8-1.2)", min=0.01, max=100.0),
+    ParamSpec("dry_friction_factor", float, _D.dry_friction_factor, "", "dry friction / nominal "
+              "(Table 1: 0.1-1.9)", min=0.01, max=100.0),
+    ParamSpec("phi_factor", float, _D.phi_factor, "", "multiplier of the valves' flow at u = 0, "
+              "phi(p) (Table 1: 0.8-1.2)", min=0.01, max=100.0),
+    ParamSpec("psi_factor", float, _D.psi_factor, "", "multiplier of the valves' flow gain, "
+              "psi(p, u) (Table 1: 0.85-1.15)", min=0.01, max=100.0),
+    # Sensors.
+    ParamSpec("noise", bool, _D.noise, "", "sensor noise and quantization on"),
+    ParamSpec("seed", int, _D.seed, "", "seed of the sensor noise", min=0, max=2**31 - 1),
+    # Valves and supply.
+    ParamSpec("valve_bandwidth", float, _D.valve_bandwidth, "Hz", "second-order valve lag "
+              "(0: none, as the paper's model)", min=0.0, max=1e5),
+    ParamSpec("conductance", float, _D.conductance, "m^3/(s Pa)", "valve sonic conductance at "
+              "|u| = u_max (ISO 6358)", min=1e-12, max=1e-4),
+    ParamSpec("p_supply", float, _D.p_supply, "Pa", "supply pressure, absolute", min=1.5e5, max=2e6),
+    # Initial condition.
+    ParamSpec("y0", float, _D.y0, "m", "initial position (0 = mid-stroke)",
+              min=-_D.stroke / 2, max=_D.stroke / 2),
+    ParamSpec("p_p0", float, _D.p_p0, "Pa", "initial chamber-P pressure, absolute", min=1e5, max=2e6),
+]
+_PLANT_FIELDS = ("sampling_period", "substeps", "mass_factor", "viscous_factor", "dry_friction_factor",
+                 "phi_factor", "psi_factor", "noise", "seed", "valve_bandwidth", "conductance",
+                 "p_supply", "y0", "p_p0")
+
+
+class GraphTimeout(HosmError):
+    """The graph did not connect within ``graph_timeout``."""
+
+
+def _stamp(msg, ns: int) -> None:
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+
+
+def _percentiles(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    v = sorted(values)
+    pick = lambda q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
+    return f"p50 {pick(0.5) * 1e3:.3f} / p99 {pick(0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
+
+
+class PlantSimulator(Node):
+    """The bench simulator node; :meth:`run` is its loop (lock-step or real time)."""
+
+    def __init__(self, **node_options):
+        """``node_options``: passed to ``Node`` (``context``, ``parameter_overrides``, ...), for tests."""
+        super().__init__(NODE_NAME, **node_options)
+        self.values = declare(self, SPECS)
+        v = self.values
+        self.params = PlantParams(**{name: v[name] for name in _PLANT_FIELDS})  # validates, names the culprit
+        self.timing = v["timing"]
+        self.period_ns = round(self.params.sampling_period * 1e9)
+        if abs(self.period_ns - self.params.sampling_period * 1e9) > 1e-3:
+            raise ParameterError("sampling_period",
+                                 f"must be a whole number of ns, got {self.params.sampling_period!r} s")
+        self.samples = round(v["duration"] / self.params.sampling_period) + 1 if v["duration"] > 0 else None
+
+        self.get_logger().info(f"parameters: {format_values(v, SPECS)}")
+        for name in unknown_overrides(self, SPECS):
+            self.get_logger().warn(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
+
+        # Endpoints last: once they are in the graph, the node is ready.
+        self.state_pub = self.create_publisher(ActuatorState, "actuator/state", qos.STATE)
+        self.truth_pub = self.create_publisher(PlantTruth, "plant/truth", qos.TRUTH)
+        self.clock_pub = (self.create_publisher(Clock, "clock", qos.CLOCK)
+                          if self.timing == "lockstep" else None)
+        self.command_sub = self.create_subscription(
+            ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
+        self._hot: HotSubscriptions | None = None  # waits on the command subscription alone
+
+        self._state = ActuatorState()
+        self._truth = PlantTruth()
+        self._clock_msg = Clock()
+        # Lock-step: the sample whose answer is awaited, and the answer.
+        self._expected = -1
+        self._answer: tuple[float, float] | None = None
+        # Real time: commands received, (received_ns, sample, u_p, u_n), in arrival order.
+        self._inbox: list[tuple[int, int, float, float]] = []
+        self._published = -1  # last sample published
+        self.counts = {"answered": 0, "late": 0, "missing": 0, "ignored": 0, "invalid": 0, "skipped": 0}
+        self._latency: list[float] = []  # s, command arrival - sample instant (real time)
+        self._lateness: list[float] = []  # s, state publication - sample instant (real time)
+        self._loop_log = LoopLogger(self.get_logger(), LOG_PERIOD)
+        self._progress_log = LoopLogger(self.get_logger(), 0.0)  # paced by progress_period
+        self._steps = 0  # samples published so far
+        self._wall_start = time.monotonic()
+        self._wall_end: float | None = None
+
+    def _warn(self, key: str, text) -> None:
+        """A warning from the 1 kHz loop: at most one per LOG_PERIOD s and key, cheaply
+        (``text`` may be a callable: a suppressed message is not even formatted)."""
+        self._loop_log.warn(key, text)
+
+    # -- callbacks -------------------------------------------------------------------
+    def _on_command(self, msg: ValveCommand, info=None) -> None:
+        if not (math.isfinite(msg.u_p) and math.isfinite(msg.u_n)):
+            self.counts["invalid"] += 1
+            return
+        if self.timing == "lockstep":
+            if msg.sample == self._expected and self._answer is None:
+                self._answer = (msg.u_p, msg.u_n)
+            else:
+                self.counts["ignored"] += 1
+            return
+        received = (info or {}).get("received_timestamp") or time.time_ns()
+        if msg.sample > self._published:
+            self.counts["invalid"] += 1  # answers a sample not published yet
+            return
+        self._inbox.append((received, msg.sample, msg.u_p, msg.u_n))
+
+    def _wait(self, timeout_ns: float) -> None:
+        """Handle the commands that arrive within ``timeout_ns`` (see :mod:`.spinning`)."""
+        self._hot.spin_once(max(int(timeout_ns), 0))
+
+    def destroy_node(self):
+        if self._hot is not None:
+            self._hot.destroy()
+        return super().destroy_node()
+
+    # -- publishing ------------------------------------------------------------------
+    def _publish(self, plant: Plant, k: int, stamp_ns: int) -> None:
+        m = plant.measure()
+        s = self._state
+        _stamp(s, stamp_ns)
+        s.sample = k
+        s.position, s.velocity, s.pressure_p, s.pressure_n = m.position, m.velocity, m.pressure_p, m.pressure_n
+        self.state_pub.publish(s)  # first: what the loop waits on
+        if self.clock_pub is not None:
+            c = self._clock_msg
+            c.clock.sec, c.clock.nanosec = s.header.stamp.sec, s.header.stamp.nanosec
+            self.clock_pub.publish(c)
+        tr = plant.truth()
+        g = self._truth
+        _stamp(g, stamp_ns)
+        g.sample = k
+        g.position, g.velocity, g.acceleration = tr.position, tr.velocity, tr.acceleration
+        g.pressure_p, g.pressure_n, g.friction_force = tr.pressure_p, tr.pressure_n, tr.friction_force
+        g.supply_mass_flow, g.air_consumed = tr.supply_mass_flow, tr.air_consumed
+        g.u_p_applied, g.u_n_applied = tr.u_p_applied, tr.u_n_applied
+        self.truth_pub.publish(g)
+        self._published = k
+
+    def _progress(self, k: int, wall_start: float, last: list[float]) -> None:
+        period = self.values["progress_period"]
+        now = time.monotonic()
+        if period > 0 and now - last[0] >= period:
+            last[0] = now
+            rate = k / (now - wall_start) if now > wall_start else 0.0
+            total = f"/{self.samples}" if self.samples else ""
+            self._progress_log.info("progress", f"progress sample={k}{total} t={k * self.params.sampling_period:.3f}"
+                                                f" s rate={rate:.0f} samples/s")
+
+    # -- start-up --------------------------------------------------------------------
+    def wait_for_graph(self, executor) -> None:
+        """Spin until the state has enough subscriptions and the command a publisher."""
+        need = self.values["wait_for_subscribers"]
+        if need == 0:
+            return
+        timeout = self.values["graph_timeout"]
+        start = time.monotonic()
+        logged = False
+        while True:
+            subs = self.state_pub.get_subscription_count()
+            pubs = self.command_sub.get_publisher_count()
+            if subs >= need and pubs >= 1:
+                break
+            if not logged:
+                self.get_logger().info(
+                    f"waiting for {need} subscription(s) on {self.state_pub.topic_name} "
+                    f"and a publisher on {self.command_sub.topic_name}")
+                logged = True
+            if timeout > 0 and time.monotonic() - start > timeout:
+                raise GraphTimeout(
+                    f"graph not connected after {timeout:g} s: {self.state_pub.topic_name} has {subs} of "
+                    f"{need} subscription(s), {self.command_sub.topic_name} {pubs} publisher(s)")
+            executor.spin_once(timeout_sec=GRAPH_POLL)
+        end = time.monotonic() + self.values["settle_time"]
+        while (left := end - time.monotonic()) > 0:
+            executor.spin_once(timeout_sec=left)
+
+    # -- loops -----------------------------------------------------------------------
+    def run(self, executor) -> None:
+        """Wait for the graph, then simulate until ``duration`` (or forever)."""
+        self._hot = HotSubscriptions(self, [self.command_sub], executor)
+        priority = self.values["realtime_priority"]
+        if priority and self.timing == "realtime":
+            error = set_realtime_priority(priority)
+            if error is None:
+                self.get_logger().info(f"SCHED_FIFO priority {priority}")
+            else:
+                self.get_logger().warn(f"{error}; running with normal scheduling")
+        self.wait_for_graph(executor)
+        self.get_logger().info(
+            f"starting ({self.timing}, {1.0 / self.params.sampling_period:g} Hz"
+            + (f", {self.samples} samples)" if self.samples else ")"))
+        freeze_startup_objects()
+        if self.timing == "lockstep":
+            self._run_lockstep(executor)
+        else:
+            self._run_realtime(executor)
+        self._wall_end = time.monotonic()
+        for pub in (self.state_pub, self.truth_pub):
+            pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+
+    def _run_lockstep(self, executor) -> None:
+        plant = Plant(self.params)
+        timeout = self.values["lockstep_timeout"]
+        u = (0.0, 0.0)
+        self._wall_start = start = time.monotonic()
+        last = [start]
+        k = 0
+        while self.samples is None or k < self.samples:
+            stamp_ns = k * self.period_ns
+            self._expected, self._answer = k, None
+            self._publish(plant, k, stamp_ns)
+            deadline = time.monotonic() + timeout
+            while self._answer is None:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    self.counts["missing"] += 1
+                    self._warn("timeout", lambda: f"no command for sample {k} within {timeout:g} s; "
+                                                  "holding the last one")
+                    break
+                self._wait(left * 1e9)
+            if self._answer is not None:
+                u = self._answer
+                self.counts["answered"] += 1
+            k += 1
+            self._steps = k
+            self._progress(k, start, last)
+            if self.samples is None or k < self.samples:
+                plant.step(*u)
+
+    def _run_realtime(self, executor) -> None:
+        p = self.params
+        substeps = p.substeps
+        # One RK4 step per call: the same arithmetic as Plant.step (h = T / substeps),
+        # so that a command can take effect at any substep boundary.
+        plant = Plant(replace(p, sampling_period=p.sampling_period / substeps, substeps=1))
+        T = self.period_ns
+        h = T / substeps
+        command_timeout_ns = round(self.values["command_timeout"] * 1e9)
+        u = (0.0, 0.0)
+        applied = -1  # sample answered by the command in force
+        applied_at = None  # ns, when it took effect
+        arrivals: dict[int, int] = {}  # sample -> received_ns of its first command
+        t0 = (time.time_ns() // T + 1) * T  # on the T grid of the system clock, as the reference
+        self._wall_start = start = time.monotonic()
+        last = [start]
+
+        def wait_until(t_ns: int) -> None:
+            while (left := t_ns - time.time_ns()) > 0:
+                self._wait(left)
+
+        def take_commands(until_ns: float) -> None:
+            nonlocal u, applied, applied_at
+            inbox = self._inbox
+            while inbox and inbox[0][0] <= until_ns:
+                received, sample, u_p, u_n = inbox.pop(0)
+                if sample in arrivals:
+                    self.counts["ignored"] += 1  # a second answer to the same sample
+                    continue
+                arrivals[sample] = received
+                self._latency.append((received - (t0 + sample * T)) * 1e-9)
+                if received <= t0 + (sample + 1) * T:
+                    self.counts["answered"] += 1
+                else:
+                    self.counts["late"] += 1
+                if sample > applied:
+                    u, applied, applied_at = (u_p, u_n), sample, received
+                else:
+                    self.counts["ignored"] += 1  # older than the command in force
+
+        k = 0
+        while True:
+            t_k = t0 + k * T
+            if k > 0:
+                # Period k-1, once its last substep has begun (t_k - h): substep j,
+                # from t_{k-1} + j h, with the newest command received before then.
+                wait_until(t_k - int(h))
+                for j in range(substeps):
+                    take_commands(t_k - T + j * h)
+                    plant.step(*u)
+            wait_until(t_k)
+            if self.samples is not None and k >= self.samples:
+                break
+            if time.time_ns() - t_k > MAX_LAG_PERIODS * T and k + 1 != self.samples:
+                # Overrun: drop this sample rather than publish a burst of stale ones
+                # (the controller would answer only the newest); the plant goes on.
+                self.counts["skipped"] += 1
+                self._warn("overrun", lambda: f"overrun: {(time.time_ns() - t_k) * 1e-6:.1f} ms late at "
+                                              f"sample {k}; skipping samples to catch up")
+                k += 1
+                self._steps = k
+                continue
+            self._publish(plant, k, t_k)
+            self._lateness.append((time.time_ns() - t_k) * 1e-9)
+            if applied_at is not None and t_k - applied_at > command_timeout_ns:
+                self._warn("stale", lambda: f"no new command for {(t_k - applied_at) * 1e-6:.1f} ms (last "
+                                            f"answered sample {applied}); holding it")
+            k += 1
+            self._steps = k
+            self._progress(k, start, last)
+        take_commands(math.inf)
+
+    def summary(self) -> str | None:
+        """The counts of the run, one line (None before sample 0)."""
+        n = self._steps
+        if n == 0:
+            return None
+        wall = (self._wall_end or time.monotonic()) - self._wall_start
+        c = self.counts
+        if self.timing == "lockstep":
+            return (
+                f"summary: {n} samples ({n * self.params.sampling_period:.3f} s simulated) in {wall:.2f} s "
+                f"wall, {n / wall:.0f} samples/s; commands answered {c['answered']}, missing {c['missing']}, "
+                f"ignored {c['ignored']}, invalid {c['invalid']}")
+        published = n - c["skipped"]
+        missing = published - c["answered"] - c["late"]
+        return (
+            f"summary: {n} samples in {wall:.2f} s wall, {c['skipped']} skipped (overruns); of the {published} "
+            f"published, commands answered in period {c['answered']} "
+            f"({100.0 * c['answered'] / max(published, 1):.2f} %), late {c['late']}, missing {missing}, "
+            f"ignored {c['ignored']}, "
+            f"invalid {c['invalid']}; command latency {_percentiles(self._latency)}; "
+            f"state publication lateness {_percentiles(self._lateness)}")
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = PlantSimulator()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node.run(executor)
+    except ParameterError as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f"invalid parameter {exc}")
+        status = 2
+    except GraphTimeout as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(str(exc))
+        status = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # SIGINT / SIGTERM: the normal way to stop a node (Jazzy raises either)
+    except Exception:
+        if rclpy.ok():
+            raise
+        # A signal shut the context down while the node was being built (RCLError).
+    finally:
+        if node is not None:
+            summary = node.summary()
+            node.destroy_node()  # first: a logger of a live node publishes to the dead /rosout
+            if summary:
+                rclpy.logging.get_logger(NODE_NAME).info(summary)
+        rclpy.try_shutdown()
+    sys.exit(status)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``reference``: the Figure 2 task, published ahead of time on ``/reference``.
+
+Each ``hosm_ros_msgs/Reference`` is stamped with the instant it is for,
+``stamp = start + k T`` (``sample`` = k), and published ``lookahead`` seconds
+before that instant, so that the controller finds the sample for each state
+waiting (it matches stamps). The values are those of
+:class:`hosm_ros.core.trajectory.Trajectory` at trajectory time
+``(k - d) T``, with d = ``start_delay`` / T samples: for the first d samples
+the initial rest (the controller holds the start position), then the task,
+then the final rest for as long as the node runs.
+
+Timing
+    lock-step (``use_sim_time``)
+        start = sim time 0, the instant of the simulator's sample 0, so that
+        sample k's stamp equals state k's stamp to the nanosecond and its time
+        is ``k * T`` as in ``hosm-sim``. Samples 0 .. lookahead go out at once;
+        each ``/clock`` tick c then brings the samples up to c + lookahead.
+    real time
+        start = the node's start, rounded down to the T grid of the system clock
+        (the simulator uses the same grid, so stamps match exactly); a wall timer
+        publishes up to now + lookahead every ``PUBLISH_PERIOD``: the initial
+        rest until the first ``/actuator/state`` sample arrives (the loop runs; the
+        subscription is then dropped), then the task from ``start_delay`` later
+        (at least ``lookahead``: what is published stays). The controller so has a
+        reference, holding the start position, from the simulator's first sample.
+
+The ``/reference`` QoS keeps the last 200 samples for late subscribers
+(transient local), so the look-ahead must stay below that.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import rclpy
+from hosm_ros_msgs.msg import ActuatorState, Reference
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from hosm_ros import qos
+from hosm_ros.core.errors import ParameterError
+from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
+from hosm_ros.nodes.spinning import HotSubscriptions
+from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+
+NODE_NAME = "reference"
+PUBLISH_PERIOD = 0.02  # s, real time: wall timer publishing the look-ahead (bursts of 20 at 1 kHz)
+LOOKAHEAD_SHARE = 0.75  # the look-ahead may use this share of the /reference queue
+
+_D = TrajectoryParams()
+SPECS = [
+    ParamSpec("y_low", float, _D.y_low, "m", "lower rest position (0 = mid-stroke)", min=STROKE_MIN,
+              max=STROKE_MAX),
+    ParamSpec("y_high", float, _D.y_high, "m", "upper rest position", min=STROKE_MIN, max=STROKE_MAX),
+    ParamSpec("v_max", float, _D.v_max, "m/s", "velocity limit of the moves", min=1e-6, max=100.0),
+    ParamSpec("a_max", float, _D.a_max, "m/s^2", "acceleration limit of the moves", min=1e-6, max=1e4),
+    ParamSpec("rest_initial", float, _D.rest_initial, "s", "rest at y_low before the first move",
+              min=0.0, max=1e5),
+    ParamSpec("rest_middle", float, _D.rest_middle, "s", "rest at y_high between up and down moves",
+              min=0.0, max=1e5),
+    ParamSpec("rest_final", float, _D.rest_final, "s", "rest at y_low after each down move",
+              min=0.0, max=1e5),
+    ParamSpec("cycles", int, _D.cycles, "", "number of up-rest-down-rest cycles", min=1, max=1_000_000),
+    ParamSpec("p_center", float, _D.p_center, "Pa", "chamber-P pressure reference at rest, absolute "
+              "(MIMO)", min=1e5, max=7e5),
+    ParamSpec("kappa", float, _D.kappa, "", "share of the nominal force m a + b v given to chamber P "
+              "(MIMO pressure reference)", min=-10.0, max=10.0),
+    ParamSpec("sampling_period", float, 1e-3, "s", "period T of the reference samples (the "
+              "simulator's)", min=1e-5, max=0.1),
+    ParamSpec("lookahead", float, 0.05, "s", "how far ahead of its instant each sample is published",
+              min=0.0, max=10.0),
+    ParamSpec("start_delay", float, 0.0, "s", "initial rest before the task starts (rounded to "
+              "whole periods)", min=0.0, max=1e5),
+]
+_TRAJECTORY_FIELDS = ("y_low", "y_high", "v_max", "a_max", "rest_initial", "rest_middle", "rest_final",
+                      "cycles", "p_center", "kappa")
+
+
+class ReferenceNode(Node):
+    """Publishes the reference samples ahead of the instants they are for."""
+
+    def __init__(self, **node_options):
+        """``node_options``: passed to ``Node`` (``context``, ``parameter_overrides``, ...), for tests."""
+        super().__init__(NODE_NAME, **node_options)
+        self.values = v = declare(self, SPECS)
+        self.trajectory = Trajectory(TrajectoryParams(**{n: v[n] for n in _TRAJECTORY_FIELDS}))
+        self.period = v["sampling_period"]
+        self.period_ns = round(self.period * 1e9)
+        self.lookahead_ns = round(v["lookahead"] * 1e9)
+        self.lockstep = bool(self.get_parameter("use_sim_time").value)
+        ahead = self.lookahead_ns // self.period_ns
+        limit = int(qos.REFERENCE.depth * LOOKAHEAD_SHARE)
+        if ahead > limit:
+            raise ParameterError("lookahead", f"{v['lookahead']:g} s is {ahead} samples at sampling_period = "
+                                              f"{self.period:g} s; at most {limit} fit the /reference queue")
+        if not self.lockstep and v["lookahead"] < 2 * PUBLISH_PERIOD:
+            raise ParameterError("lookahead", f"must be >= {2 * PUBLISH_PERIOD:g} s in real time (the samples "
+                                              f"go out every {PUBLISH_PERIOD:g} s), got {v['lookahead']:g} s")
+        self._delay_samples = round(v["start_delay"] / self.period)
+        self.delay: int | None = self._delay_samples  # sample at which the task starts
+
+        log = self.get_logger()
+        log.info(f"parameters: {format_values(v, SPECS)}")
+        log.info(f"task of {self.trajectory.duration:.3f} s after {self._delay_samples} sample(s) of rest; "
+                 f"{'lock-step: start at sim time 0' if self.lockstep else 'real time: start once connected'}")
+        for name in unknown_overrides(self, SPECS):
+            log.warn(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
+
+        # Endpoints last: once they are in the graph, the node is ready.
+        self.reference_pub = self.create_publisher(Reference, "reference", qos.REFERENCE)
+        self._msg = Reference()
+        self._start_ns: int | None = None
+        self._next = 0  # next sample index to publish
+        self._hot: HotSubscriptions | None = None
+        if self.lockstep:
+            self.clock_sub = self.create_subscription(Clock, "clock", self._on_clock, qos.CLOCK)
+            self._start(0)
+            self._publish_until(0)
+        else:
+            self.delay = None  # the task waits for the first state sample
+            self._start(time.time_ns() // self.period_ns * self.period_ns)
+            self._timer = self.create_timer(PUBLISH_PERIOD, self._on_publish_timer)
+            # Only until the first sample (then destroyed): when the loop really runs.
+            self._state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_first_state,
+                                                       qos.STATE_LATEST)
+
+    def _start(self, start_ns: int) -> None:
+        self._start_ns = start_ns
+        self._next = 0
+
+    def _publish_until(self, now_ns: int) -> None:
+        """Publish every sample whose instant is at most ``now_ns`` + lookahead."""
+        last = (now_ns + self.lookahead_ns - self._start_ns) // self.period_ns
+        m = self._msg
+        T = self.period
+        while self._next <= last:
+            k = self._next
+            r = self.trajectory.sample((k - self.delay) * T if self.delay is not None else -T)
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(self._start_ns + k * self.period_ns,
+                                                                1_000_000_000)
+            m.sample = k
+            m.position, m.velocity, m.acceleration, m.jerk = r.position, r.velocity, r.acceleration, r.jerk
+            m.pressure_p, m.pressure_p_rate = r.pressure_p, r.pressure_p_rate
+            self.reference_pub.publish(m)
+            self._next = k + 1
+
+    # -- lock-step -------------------------------------------------------------------
+    def _on_clock(self, msg: Clock) -> None:
+        self._publish_until(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+
+    # -- real time -------------------------------------------------------------------
+    def _on_first_state(self, msg: ActuatorState) -> None:
+        if self.delay is not None:
+            return
+        # The loop runs: the task starts start_delay after this sample, and after the
+        # initial-rest samples already published.
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        k_first = max((stamp - self._start_ns) // self.period_ns, 0)
+        self.delay = max(k_first + self._delay_samples, self._next)
+        self.destroy_subscription(self._state_sub)
+        self._state_sub = None
+        self.get_logger().info(f"first state sample {msg.sample}: the task starts at reference sample "
+                               f"{self.delay}, {(self.delay - k_first) * self.period:.3f} s later")
+
+    def _on_publish_timer(self) -> None:
+        self._publish_until(time.time_ns())
+
+    # -- spinning --------------------------------------------------------------------
+    def spin(self, executor) -> None:
+        """Until shutdown. Lock-step: ``/clock`` (1 message per sample, to this node's
+        subscription and its TimeSource's) waited on alone, see
+        :mod:`hosm_ros.nodes.spinning`; real time: the executor (timers)."""
+        if not self.lockstep:
+            executor.spin()
+            return
+        self._hot = HotSubscriptions(self, [s for s in self.subscriptions if s.topic_name == "/clock"], executor)
+        self._hot.spin()
+
+    def destroy_node(self):
+        if self._hot is not None:
+            self._hot.destroy()
+        return super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = ReferenceNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node.spin(executor)
+    except ParameterError as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f"invalid parameter {exc}")
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # SIGINT / SIGTERM: the normal way to stop a node (Jazzy raises either)
+    except Exception:
+        if rclpy.ok():
+            raise
+        # A signal shut the context down while the node was being built (RCLError).
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(status)
+
+
+if __name__ == "__main__":
+    main()

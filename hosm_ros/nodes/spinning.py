@@ -1,0 +1,186 @@
+# SPDX-License-Identifier: Apache-2.0
+"""What a 1 kHz rclpy loop needs that rclpy makes slow: waiting, logging, scheduling.
+
+:class:`HotSubscriptions` waits on a node's 1 kHz subscriptions alone, the way
+``rclpy.wait_for_message`` waits; :class:`LoopLogger` logs from the loop without
+rclpy's 3 ms caller lookup; :func:`set_realtime_priority` puts the process on
+``SCHED_FIFO``.
+
+An rclpy executor rebuilds its wait set from every entity of every node on each
+``spin_once`` (six parameter services, the type description service, timers,
+guard conditions ...): about 150 us of CPU per call on these machines, i.e. per
+message, when the loop's own work is 100-200 us. :class:`HotSubscriptions`
+keeps a wait set holding only the given subscriptions and the SIGINT guard
+condition (about 40 us per wait), takes every message they hold and calls each
+subscription's own callback; every :data:`SERVICE_PERIOD` it also lets the
+node's executor serve the other entities (parameter services, timers), so
+``ros2 param`` still works. Callbacks are those given to ``create_subscription``:
+the node stays an ordinary rclpy node, and the executor alone would run it the
+same way, only slower.
+
+(``rclpy.experimental.EventsExecutor`` would be the standard answer, but in these
+Jazzy wheels a node spun by it ignores SIGINT and SIGTERM and keeps a core 17 %
+busy while idle.)
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import time
+
+from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.logging import LoggingSeverity
+from rclpy.signals import SignalHandlerGuardCondition
+from rclpy.subscription import Subscription
+
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "freeze_startup_objects",
+           "set_realtime_priority"]
+
+SERVICE_PERIOD = 0.1  # s, wall: how often the node's executor serves the other entities
+FOREVER = -1  # rcl_wait timeout: block until something is ready
+
+
+class HotSubscriptions:
+    """Wait on ``subscriptions`` alone; dispatch their messages to their callbacks.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        Owner of the subscriptions (and of the context).
+    subscriptions : list of rclpy.subscription.Subscription
+        Served in this order when several are ready.
+    executor : rclpy.executors.Executor
+        The node's executor, spun now and then for everything else.
+    """
+
+    def __init__(self, node, subscriptions, executor):
+        self._subs = list(subscriptions)
+        self._context = node.context
+        self._executor = executor
+        self._wait_set = _rclpy.WaitSet(len(self._subs), 1, 0, 0, 0, 0, node.context.handle)
+        self._sigint = SignalHandlerGuardCondition(context=node.context)
+        self._with_info = [s._callback_type == Subscription.CallbackType.WithMessageInfo for s in self._subs]
+        self._serviced = time.monotonic()
+
+    def spin_once(self, timeout_ns: int = FOREVER) -> int:
+        """Wait at most ``timeout_ns`` (-1: no limit); run the callbacks; return how many ran.
+
+        Raises
+        ------
+        ExternalShutdownException
+            On SIGINT or SIGTERM, or when the context is shut down.
+        """
+        ws = self._wait_set
+        ws.clear_entities()
+        for sub in self._subs:
+            ws.add_subscription(sub.handle)
+        ws.add_guard_condition(self._sigint.handle)
+        ws.wait(int(timeout_ns) if timeout_ns >= 0 else FOREVER)
+        if ws.get_ready_entities("guard_condition") or not self._context.ok():
+            raise ExternalShutdownException()
+        ready = ws.get_ready_entities("subscription")
+        count = 0
+        if ready:
+            for sub, with_info in zip(self._subs, self._with_info):
+                handle = sub.handle
+                if handle.pointer not in ready:
+                    continue
+                with handle:
+                    while (item := handle.take_message(sub.msg_type, sub.raw)) is not None:
+                        sub.callback(*item) if with_info else sub.callback(item[0])
+                        count += 1
+        now = time.monotonic()
+        if now - self._serviced >= SERVICE_PERIOD:
+            self._serviced = now
+            self._executor.spin_once(timeout_sec=0.0)
+        return count
+
+    def spin(self) -> None:
+        """Until shutdown; the executor is served at least every :data:`SERVICE_PERIOD`."""
+        freeze_startup_objects()
+        period_ns = int(SERVICE_PERIOD * 1e9)
+        while True:
+            self.spin_once(period_ns)
+
+    def destroy(self) -> None:
+        self._sigint.destroy()
+
+
+def freeze_startup_objects() -> None:
+    """Exclude everything allocated so far (rclpy, numpy, tables) from the cyclic GC.
+
+    A full collection scans every live object: several milliseconds here, i.e.
+    missed periods, at intervals set by the allocation rate. The loop's own
+    garbage (small lists and floats) is freed by reference counting; frozen
+    objects are simply never scanned again (:func:`gc.freeze`).
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def set_realtime_priority(priority: int) -> str | None:
+    """Put every thread of this process (the middleware's too) on ``SCHED_FIFO`` ``priority``.
+
+    For the real-time loop on a busy machine: a woken normal-priority process may
+    wait several milliseconds for a core, a FIFO one does not (ros2_control's
+    controller_manager does the same). Only for loops that sleep most of the time;
+    the kernel's RT throttling (95 % by default) keeps the machine usable anyway.
+
+    Returns
+    -------
+    str or None
+        None on success (or ``priority`` 0: nothing to do), else why it failed
+        (not permitted, not Linux), for the caller to log.
+    """
+    if priority <= 0:
+        return None
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_FIFO is not available on this system"
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:
+        return f"cannot set SCHED_FIFO priority {priority}: {exc}"
+    return None
+
+
+class LoopLogger:
+    """Log from a 1 kHz loop: at most once per ``period`` s per key, and cheaply.
+
+    rclpy's ``logger.info()`` finds its caller with ``inspect.getframeinfo`` and
+    ``os.path.realpath`` on every frame up the stack: about 3 ms per call here,
+    three periods of the loop (and ``throttle_duration_sec`` pays it even when it
+    prints nothing). This calls the rcutils log function rclpy itself ends with
+    (console and ``/rosout`` alike), about 15 us.
+
+    Parameters
+    ----------
+    logger : rclpy.impl.rcutils_logger.RcutilsLogger
+        The node's logger (``node.get_logger()``).
+    period : float
+        s, minimum interval between two messages of the same key.
+    """
+
+    def __init__(self, logger, period: float):
+        self._logger = logger
+        self._period = period
+        self._last: dict[str, float] = {}
+
+    def log(self, key: str, severity, text) -> bool:
+        """Log ``text`` (a string, or a callable returning it, called only if logged)."""
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) < self._period or not self._logger.is_enabled_for(severity):
+            return False
+        self._last[key] = now
+        _rclpy.rclpy_logging_rcutils_log(severity, self._logger.name, text() if callable(text) else text,
+                                         key, __file__, 0)
+        return True
+
+    def info(self, key: str, text) -> bool:
+        return self.log(key, LoggingSeverity.INFO, text)
+
+    def warn(self, key: str, text) -> bool:
+        return self.log(key, LoggingSeverity.WARN, text)

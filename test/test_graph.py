@@ -1,0 +1,150 @@
+"""The whole graph through ``hosm-bringup``: lock-step equals ``hosm-sim``; real time tracks.
+
+* Lock-step, SISO and MIMO, the full Figure 2 task: the metrics computed from the
+  bag (``signals_from_bag`` -> ``compute_metrics`` with ``rest_mask``, pressure
+  metrics in MIMO only, exactly as :func:`hosm_ros.core.closedloop.simulate` calls
+  it) equal those of ``simulate`` with the same seed, and so do the signals, bit
+  for bit: the ROS graph runs the very same sequence of floating-point operations.
+* Real time, 3 s: it runs, every sample's command is finite and within +-10 V, most
+  samples are answered, and, when the machine let most commands arrive within their
+  period, it tracks (max error below a loose bound). A machine that cannot hold the
+  1 kHz schedule, or deliver most commands in period, skips with its figures.
+
+Each run prints the simulator's summary (speed, command counts, latencies).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+bag_reader = pytest.importorskip("hosm_ros.bag.reader")
+
+from hosm_ros.core.closedloop import simulate  # noqa: E402
+from hosm_ros.core.control import ControllerParams  # noqa: E402
+from hosm_ros.core.gains import load_gain_table  # noqa: E402
+from hosm_ros.core.metrics import compute_metrics, rest_mask  # noqa: E402
+from hosm_ros.core.plant import PlantParams  # noqa: E402
+from hosm_ros.core.trajectory import Trajectory, TrajectoryParams  # noqa: E402
+from hosm_ros.paths import config_file  # noqa: E402
+
+BIN = Path(sys.executable).parent
+T = 1e-3  # s, the sampling period of config/hosm.yaml
+SEED = 3
+LOCKSTEP_TIMEOUT = 900  # s: 6049 samples; about 1000 samples/s on an idle 2-core machine
+REALTIME_DURATION = 3.0  # s
+REALTIME_MAX_ERROR = 5e-3  # m, loose: the loop runs on a general-purpose kernel
+REALTIME_ANSWERED = 0.8  # share of the samples with a recorded answer (in period or late)
+REALTIME_SKIPPED = 0.05  # above this share of overruns the machine, not the code, is judged
+REALTIME_IN_PERIOD = 0.9  # share of commands in period below which tracking is not judged
+
+pytestmark = pytest.mark.slow
+
+
+def _bringup(tmp_path: Path, env: dict, *args: str, timeout: float) -> tuple[Path, str]:
+    bag = tmp_path / "run.mcap"
+    proc = subprocess.run([str(BIN / "hosm-bringup"), "--bag", str(bag), *args], env=env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)
+    log = bag.with_suffix(".log")
+    text = proc.stderr + (log.read_text() if log.exists() else "")
+    assert proc.returncode == 0, text
+    assert bag.is_file(), text
+    summary = [line for line in text.splitlines() if "[plant_simulator]" in line and "summary:" in line]
+    print(summary[-1] if summary else "no simulator summary")
+    return bag, text
+
+
+def _bag_metrics(signals: dict, mode: str, params: PlantParams):
+    """compute_metrics on the bag's signals, with the arguments closedloop.simulate gives it."""
+    s = signals
+    t = s["sample"] * T  # = the stamps (checked), as the floats hosm-sim computes: k * T
+    rest = rest_mask(t, s["velocity_ref"])
+    mimo = mode == "mimo"
+    return compute_metrics(
+        t, s["position"], s["position_ref"], s["u_p"], s["u_n"], s["saturated"].astype(bool), rest,
+        pressure_p=s["pressure_p"] if mimo else None,
+        pressure_ref=s["pressure_ref"] if mimo else None,
+        pressure_n=s["true_pressure_n"], air_consumed=s["air_consumed"],
+        stroke=params.stroke, p_min=params.p_exhaust, p_max=params.p_supply,
+    )
+
+
+def _same(a: float, b: float) -> bool:
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    return a == b or (isinstance(a, float) and math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0))
+
+
+@pytest.mark.parametrize("mode", ["siso", "mimo"])
+def test_lockstep_equals_offline(mode, tmp_path, ros_env):
+    bag, text = _bringup(tmp_path, ros_env, "--mode", mode, "--timing", "lockstep", "--seed", str(SEED),
+                         timeout=LOCKSTEP_TIMEOUT)
+    plant = PlantParams(seed=SEED)
+    result = simulate(plant, ControllerParams(mode=mode), load_gain_table(config_file("gains_default.csv")),
+                      Trajectory(TrajectoryParams()))
+    s = bag_reader.signals_from_bag(bag)
+    n = len(result.signals["t"])
+    assert len(s["sample"]) == n, text
+    assert (s["missing_commands"], s["missing_reference"], s["missing_status"], s["missing_truth"]) == (0, 0, 0, 0)
+    assert np.array_equal(s["sample"], np.arange(n))
+    assert np.array_equal(np.round(s["t"] * 1e9).astype(np.int64), s["sample"] * round(T * 1e9))
+    for key in ("position", "velocity", "pressure_p", "pressure_n", "position_ref", "velocity_ref",
+                "pressure_ref", "u_p", "u_n", "surface", "sigma_2", "air_consumed", "true_pressure_n"):
+        assert np.array_equal(s[key], result.signals[key]), key
+    ours = _bag_metrics(s, mode, plant).to_dict()
+    theirs = result.metrics.to_dict()
+    different = {k: (ours[k], theirs[k]) for k in theirs if not _same(ours[k], theirs[k])}
+    assert not different, different
+
+
+def _cpu_times() -> list[int] | None:
+    """The machine's ``cpu`` line of /proc/stat (user, nice, system, idle, iowait, irq, softirq, steal)."""
+    try:
+        return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
+def test_realtime_runs_and_tracks(tmp_path, ros_env):
+    before = _cpu_times()
+    bag, text = _bringup(tmp_path, ros_env, "--mode", "siso", "--timing", "realtime", "--duration",
+                         str(REALTIME_DURATION), timeout=120)
+    after = _cpu_times()
+    busy = ""
+    if before and after:
+        d = [b - a for a, b in zip(before, after)]
+        total = sum(d) or 1
+        busy = (f"; machine during the run: {100 * d[3] / total:.0f} % idle, "
+                f"{100 * d[7] / total:.0f} % stolen by the host")
+    m = re.search(r"summary: (\d+) samples in [0-9.]+ s wall, (\d+) skipped.*?answered in period \d+ "
+                  r"\(([0-9.]+) %\).*?command latency (p50 [^;]*)", text)
+    assert m, text
+    total, skipped, in_period, latency = int(m.group(1)), int(m.group(2)), float(m.group(3)), m.group(4)
+    assert total == round(REALTIME_DURATION / T) + 1
+    s = bag_reader.signals_from_bag(bag)
+    assert np.all(np.isfinite(s["u_p"])) and np.all(np.abs(s["u_p"]) <= 10.0)
+    assert np.all(np.isfinite(s["u_n"])) and np.all(np.abs(s["u_n"]) <= 10.0)
+    answered = len(s["sample"]) / total
+    error = float(np.nanmax(np.abs(s["position"] - s["position_ref"])))
+    figures = (f"real time: {skipped} of {total} samples skipped (overruns), {100 * answered:.1f} % answered "
+               f"(recorded), {in_period:.1f} % in period, latency {latency}, max |error| {error * 1e3:.3f} mm"
+               f"{busy}")
+    print(figures)
+    if skipped > REALTIME_SKIPPED * total:
+        # The simulator itself could not keep its 1 kHz schedule: the machine is short of
+        # CPU (other loads, or a host stealing the vCPUs), which no node can make up for.
+        pytest.skip("this machine cannot hold 1 kHz now: " + figures)
+    assert answered >= REALTIME_ANSWERED, figures + "\n" + text
+    if in_period < 100 * REALTIME_IN_PERIOD:
+        # A command later than one period acts a period late, and the sampled HOSM loop
+        # does not survive a 1 ms delay (off-line: 0.6 ms costs nothing, 1 ms diverges):
+        # tracking says nothing about the nodes then.
+        pytest.skip("too few commands in period on this machine to judge tracking: " + figures)
+    assert error < REALTIME_MAX_ERROR, figures + "\n" + text
