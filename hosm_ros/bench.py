@@ -50,7 +50,7 @@ def _pong() -> int:
         out.sample = msg.sample
         pub.publish(out)
 
-    node.create_subscription(ActuatorState, "bench/state", echo, qos.STATE_LATEST)
+    node.create_subscription(ActuatorState, "bench/state", echo, qos.STATE)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -62,7 +62,12 @@ def _pong() -> int:
 
 
 def ping_pong(duration: float) -> dict:
-    """Run the ping side here and the pong in a subprocess; return the figures."""
+    """Run the ping side here and the pong in a subprocess; return the figures.
+
+    The ping is a plain ``create_timer(0.001)`` spun by ``rclpy.spin_once``,
+    as in the measurements of ``shared/notes/ros2-on-wheels.md``; both ends use
+    the graph's keep-last-10 profiles (``qos.STATE``, ``qos.COMMAND``).
+    """
     import rclpy
 
     from hosm_ros_msgs.msg import ActuatorState, ValveCommand
@@ -72,13 +77,25 @@ def ping_pong(duration: float) -> dict:
     pong = subprocess.Popen([sys.executable, "-m", "hosm_ros.bench", "--pong"], start_new_session=True)
     rclpy.init()
     node = rclpy.create_node("hosm_bench_ping")
+    n = int(duration / PERIOD)
     sent: dict[int, float] = {}
     rtt: list[float] = []
+    ticks: list[float] = []
+    msg = ActuatorState()
 
-    def back(msg: ValveCommand) -> None:
-        t_sent = sent.pop(msg.sample, None)
+    def back(reply: ValveCommand) -> None:
+        t_sent = sent.pop(reply.sample, None)
         if t_sent is not None:
             rtt.append(time.perf_counter() - t_sent)
+
+    def tick() -> None:
+        k = len(ticks)
+        if k >= n:
+            return
+        msg.sample = k
+        ticks.append(time.perf_counter())
+        sent[k] = ticks[-1]
+        pub.publish(msg)
 
     pub = node.create_publisher(ActuatorState, "bench/state", qos.STATE)
     node.create_subscription(ValveCommand, "bench/command", back, qos.COMMAND)
@@ -88,24 +105,11 @@ def ping_pong(duration: float) -> dict:
             rclpy.spin_once(node, timeout_sec=0.05)
             if time.monotonic() > deadline:
                 raise RuntimeError("bench: the pong process never connected")
-        msg = ActuatorState()
-        n = int(duration / PERIOD)
-        start = time.perf_counter()
-        ticks = []
-        for k in range(n):
-            target = start + k * PERIOD
-            while True:
-                now = time.perf_counter()
-                if now >= target:
-                    break
-                rclpy.spin_once(node, timeout_sec=min(target - now, 2e-4))
-            msg.sample = k
-            sent[k] = time.perf_counter()
-            ticks.append(sent[k])
-            pub.publish(msg)
-            rclpy.spin_once(node, timeout_sec=0)
-        end = time.perf_counter() + 0.2
-        while time.perf_counter() < end:
+        node.create_timer(PERIOD, tick)
+        while len(ticks) < n:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        end = time.monotonic() + 0.2
+        while time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.01)
     finally:
         node.destroy_node()
@@ -117,7 +121,7 @@ def ping_pong(duration: float) -> dict:
         "samples": n,
         "rate_hz": (n - 1) / (ticks[-1] - ticks[0]),
         "lost": n - r.size,
-        "answered_within_period": float(np.mean(r <= PERIOD)) * r.size / n,
+        "answered_within_period": float(np.sum(r <= PERIOD)) / n,
         "rtt_p50_ms": float(np.percentile(r, 50)) * 1e3,
         "rtt_p99_ms": float(np.percentile(r, 99)) * 1e3,
         "rtt_max_ms": float(np.max(r)) * 1e3,

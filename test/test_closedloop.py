@@ -7,6 +7,8 @@ the bench's.
 
 import pytest
 
+from hosm_ros.core.errors import ParameterError
+
 from hosm_ros.cli.sim import gains_path
 from hosm_ros.core.closedloop import simulate
 from hosm_ros.core.control import ControllerParams
@@ -54,3 +56,19 @@ def test_same_seed_same_run_other_seed_other_run(table):
     c = run(table, seed=6)
     assert repr(a) == repr(b)  # bit for bit (repr: NaN pressure fields compare unequal)
     assert a.rest_mean_error_m != c.rest_mean_error_m
+
+
+def test_one_period_late_commands_still_track_three_do_not(table):
+    # What a real-time answer that misses its period does: the default tuning
+    # keeps the bench's accuracy with each command applied one period late,
+    # and loses the surface at three (the loop's delay margin).
+    traj = Trajectory(TrajectoryParams())
+    late = simulate(PlantParams(), ControllerParams(), table, traj, command_delay=1).metrics
+    assert late.max_error_m < 1.38e-3
+    very_late = simulate(PlantParams(), ControllerParams(), table, traj, command_delay=3).metrics
+    assert very_late.diverged
+
+
+def test_command_delay_is_validated(table):
+    with pytest.raises(ParameterError, match="command_delay"):
+        simulate(PlantParams(), ControllerParams(), table, Trajectory(TrajectoryParams()), command_delay=-1)

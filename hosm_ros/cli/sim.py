@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--alpha2", type=float, default=None, help="Pa/s, MIMO pressure gain (default 4e5)")
     ap.add_argument("--acceleration", choices=ACCELERATION_SOURCES, default="derivative", help="sigma_ddot source")
     ap.add_argument("--valve-bandwidth", type=float, default=None, help="Hz, valve lag; 0 = none (the paper's model)")
+    ap.add_argument("--delay", type=int, default=0, help="samples: apply each command that many periods late")
     ap.add_argument("--plot", metavar="FILE", help="write the paper's figures to a PNG")
     ap.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     return ap
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         plant, ctrl, traj_params = setup_from_args(args)
         table = load_gain_table(gains_path(args.gains))
         traj = Trajectory(traj_params)
-        result = simulate(plant, ctrl, table, traj, duration=args.duration)
+        result = simulate(plant, ctrl, table, traj, duration=args.duration, command_delay=args.delay)
     except HosmError as exc:
         print(f"hosm-sim: error: {exc}", file=sys.stderr)
         return 2
@@ -143,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         "psi": args.psi,
         "noise": args.noise,
         "seed": args.seed,
+        "command_delay": args.delay,
         "gains": args.gains,
         "epsilon_s": table.epsilon,
         "t_F_s": table.t_F,

@@ -8,11 +8,13 @@ with two voltages and the plant integrates one period with them held
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .control import ControllerParams, SlidingModeController
+from .errors import ParameterError
 from .gains import GainTable
 from .metrics import Metrics, compute_metrics, rest_mask
 from .nominal import NominalModel, fit_nominal_model
@@ -47,10 +49,14 @@ def simulate(
     trajectory: Trajectory,
     duration: float | None = None,
     model: NominalModel | None = None,
+    command_delay: int = 0,
 ) -> ClosedLoopResult:
     """Run the sampled loop for ``duration`` seconds (default: the trajectory's).
 
-    The plant starts where ``plant_params`` says (``y0``, ``p_p0``); the
+    ``command_delay`` (samples) applies the command computed at sample k over
+    period k + command_delay instead of k: what a late answer does to the loop
+    (the real-time graph applies a command that misses its period one period
+    late). The plant starts where ``plant_params`` says (``y0``, ``p_p0``); the
     defaults are the default trajectory's initial position and pressure.
     """
     model = model or fit_nominal_model(plant_params)
@@ -59,7 +65,10 @@ def simulate(
     dt = plant_params.sampling_period
     duration = trajectory.duration if duration is None else duration
     n = int(round(duration / dt)) + 1
+    if not (isinstance(command_delay, int) and command_delay >= 0):
+        raise ParameterError("command_delay", f"must be an integer >= 0 (samples), got {command_delay!r}")
     rec = {name: np.empty(n) for name in SIGNALS}
+    pending = deque([(0.0, 0.0)] * command_delay)  # commands computed, not yet applied
     for k in range(n):
         meas = plant.measure()
         t = meas.t
@@ -84,7 +93,8 @@ def simulate(
         rec["surface"][k] = out.surface
         rec["phase"][k] = out.phase
         rec["sigma_2"][k] = out.sigma_2
-        plant.step(out.u_p, out.u_n)
+        pending.append((out.u_p, out.u_n))
+        plant.step(*pending.popleft())
     rest = rest_mask(rec["t"], rec["velocity_ref"])
     mimo = controller_params.mode == "mimo"
     metrics = compute_metrics(
