@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ParameterError
-from .plant import PlantParams, valve_flow
+from .plant import ChamberVolumes, PlantParams, valve_flow
 
 __all__ = ["NominalModel", "FitReport", "fit_nominal_model"]
 
@@ -50,7 +50,7 @@ class FitReport:
 
 
 @dataclass(frozen=True)
-class NominalModel:
+class NominalModel(ChamberVolumes):
     """What the controller knows of the plant (nominal values, eqs (3)-(4)).
 
     Polynomials are coefficient tuples, highest power first, in ``p / 1 bar``.
@@ -83,16 +83,6 @@ class NominalModel:
     def flow(self, u: float, p: float) -> float:
         """kg/s, the affine model (2)."""
         return self.phi(p) + self.psi(p, u >= 0.0) * u
-
-    def volume_p(self, y: float) -> float:
-        """m^3, V_P(y)."""
-        y = min(max(y, -self.stroke / 2), self.stroke / 2)
-        return self.dead_volume_p + self.area_p * (self.stroke / 2 + y)
-
-    def volume_n(self, y: float) -> float:
-        """m^3, V_N(y)."""
-        y = min(max(y, -self.stroke / 2), self.stroke / 2)
-        return self.dead_volume_n + self.area_n * (self.stroke / 2 - y)
 
     @property
     def krt(self) -> float:

@@ -33,6 +33,7 @@ from .errors import ParameterError, check_finite, check_positive, check_range
 
 __all__ = [
     "PlantParams",
+    "ChamberVolumes",
     "Measurement",
     "Truth",
     "Plant",
@@ -58,8 +59,25 @@ TABLE1 = {
 P_P, P_N, VEL, POS, XVP, DXVP, XVN, DXVN, VFILT, AIR = range(10)
 
 
+class ChamberVolumes:
+    """Chamber volumes from the stroke, for anything with ``stroke``,
+    ``dead_volume_p``/``_n`` and ``area_p``/``_n`` (plant and nominal model).
+    Positions beyond the stroke (end-stop contact) count as the stroke's end.
+    """
+
+    def volume_p(self, y: float) -> float:
+        """m^3, V_P(y) = V_dP + S_P (stroke/2 + y)."""
+        y = min(max(y, -self.stroke / 2), self.stroke / 2)
+        return self.dead_volume_p + self.area_p * (self.stroke / 2 + y)
+
+    def volume_n(self, y: float) -> float:
+        """m^3, V_N(y) = V_dN + S_N (stroke/2 - y)."""
+        y = min(max(y, -self.stroke / 2), self.stroke / 2)
+        return self.dead_volume_n + self.area_n * (self.stroke / 2 - y)
+
+
 @dataclass(frozen=True)
-class PlantParams:
+class PlantParams(ChamberVolumes):
     """Every physical number of the bench, SI units.
 
     Geometry and tuning of the paper's bench (section 2.1, 4.2); the rest are
@@ -193,16 +211,6 @@ class PlantParams:
     def stiction(self) -> float:
         """N, breakaway friction."""
         return self.stiction_nominal * self.dry_friction_factor
-
-    def volume_p(self, y: float) -> float:
-        """m^3, V_P(y) = V_dP + S_P (stroke/2 + y)."""
-        y = min(max(y, -self.stroke / 2), self.stroke / 2)
-        return self.dead_volume_p + self.area_p * (self.stroke / 2 + y)
-
-    def volume_n(self, y: float) -> float:
-        """m^3, V_N(y) = V_dN + S_N (stroke/2 - y)."""
-        y = min(max(y, -self.stroke / 2), self.stroke / 2)
-        return self.dead_volume_n + self.area_n * (self.stroke / 2 - y)
 
     def with_table1(self, **factors: float) -> "PlantParams":
         """A copy with Table 1 multipliers replaced (names as in :data:`TABLE1`)."""
