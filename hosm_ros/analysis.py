@@ -30,7 +30,18 @@ time at the recorder, the header stamp = the state's sampling instant):
       missed, messages lost by the middleware), when it closed the file.
 
 A file without summary (recorder killed) is analysed from its closed chunks with a
-warning; ``hosm-bag recover`` rewrites it whole.
+warning; ``hosm-bag recover`` rewrites it whole. A rosbag2 bag directory
+(``metadata.yaml`` beside the ``.mcap`` files, as ``bag_recorder`` writes with
+``storage:=directory``) is analysed as one recording, its files in order.
+
+Replay comparison (:func:`compare_bags`, ``hosm-analyze --compare ORIGINAL REPLAYED``)
+    A recorded run and a replay of its states and references through a controller with
+    another tuning (``docs/replay.md``): the two command sequences aligned on the
+    ``sample`` counter, the per-sample difference (mean and max |du|, correlation) of
+    u_P and u_N, the chattering index (mean |u_k - u_(k-1)|, as ``chattering_v``) and the
+    saturated fraction of both, and the replayed controller's phases and switching
+    surface. The replay is open loop: the states are the recorded ones, so these
+    figures compare the control laws on the same data, not two closed loops.
 """
 
 from __future__ import annotations
@@ -49,6 +60,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from .bag.directory import bag_files, is_bag_directory, unlisted_files
 from .bag.reader import (
     COMMAND_TOPIC,
     DEFAULT_TOPICS,
@@ -56,6 +68,11 @@ from .bag.reader import (
     STATE_TOPIC,
     STATUS_TOPIC,
     TRUTH_TOPIC,
+    BagReadError,
+    _first_by_sample,
+    bag_topics,
+    read_bag,
+    read_metadata,
     sample_from_cdr,
     signals_from_bag,
 )
@@ -69,8 +86,10 @@ __all__ = [
     "RECORDING_METADATA",
     "BagAnalysis",
     "BagFileError",
+    "CommandComparison",
     "LoopHealth",
     "analyze_bag",
+    "compare_bags",
     "export_csv",
     "flatten_message",
     "parse_settings",
@@ -213,8 +232,81 @@ class _Raw:
             self.sample.append(sample_from_cdr(data))
 
 
-def _scan(path: Path, progress: Progress | None):
-    scan = McapScan(path, salvage=False)
+class _BagScan:
+    """:class:`~hosm_ros.bag.recover.McapScan` over the files of a bag directory, as one.
+
+    The same attributes (``channels``, ``schemas``, ``metadata``, ``complete``, ``stop``,
+    ``problems``, ``messages_read``) and :meth:`messages`; channel and schema ids are
+    made unique across files (file ``i``'s id ``n`` becomes ``(i + 1) * 65536 + n``).
+    """
+
+    _STRIDE = 1 << 16  # MCAP channel and schema ids are uint16
+
+    def __init__(self, files: list[Path]):
+        self.scans = [McapScan(f, salvage=False) for f in files]
+        self.channels: dict[int, Any] = {}
+        self.schemas: dict[int, Any] = {}
+        self.metadata: list = []
+
+    @property
+    def complete(self) -> bool:
+        return all(s.complete for s in self.scans)
+
+    @property
+    def stop(self) -> str:
+        cut = [f"{s.path.name}: {s.stop}" for s in self.scans if not s.complete]
+        return "; ".join(cut) if cut else "complete"
+
+    @property
+    def problems(self) -> list[str]:
+        return [f"{s.path.name}: {problem}" for s in self.scans for problem in s.problems]
+
+    @property
+    def messages_read(self) -> int:
+        return sum(s.messages_read for s in self.scans)
+
+    def _map(self, base: int, scan: McapScan, channel_id: int) -> None:
+        channel = scan.channels.get(channel_id)
+        if channel is None:
+            return
+        schema_id = base + channel.schema_id if channel.schema_id else 0
+        schema = scan.schemas.get(channel.schema_id)
+        if schema is not None and schema_id not in self.schemas:
+            self.schemas[schema_id] = replace(schema, id=schema_id)
+        self.channels[base + channel_id] = replace(channel, id=base + channel_id, schema_id=schema_id)
+
+    def messages(self, progress: Callable[[int, int], None] | None = None):
+        total = sum(s.size for s in self.scans) or 1
+        done = 0
+        for i, scan in enumerate(self.scans):
+            base = (i + 1) * self._STRIDE
+            report = None
+            if progress is not None:
+                def report(n: int, _size: int, done=done) -> None:
+                    progress(done + n, total)
+            for channel_id, sequence, log_time, publish_time, data in scan.messages(report):
+                key = base + channel_id
+                if key not in self.channels:
+                    self._map(base, scan, channel_id)
+                yield key, sequence, log_time, publish_time, data
+            for channel_id in scan.channels:  # channels without messages too
+                if base + channel_id not in self.channels:
+                    self._map(base, scan, channel_id)
+            self.metadata.extend(scan.metadata)
+            done += scan.size
+
+
+def _bag_paths(path: str | os.PathLike) -> list[Path]:
+    """The MCAP files of ``path`` (a file, or a bag directory), each checked."""
+    files = bag_files(path)
+    if not files:
+        raise BagFileError(f"{path}: its metadata.yaml names no file (the recorder stopped "
+                           "before its first file was complete?)")
+    return [check_bag_file(f) for f in files]
+
+
+def _scan(path: Path | list[Path], progress: Progress | None):
+    scan = McapScan(path, salvage=False) if isinstance(path, Path) else _BagScan(path)
     counts: dict[int, int] = {}
     raw: dict[str, _Raw] = {}
     wanted: dict[int, tuple[str, bool, bool] | None] = {}
@@ -448,8 +540,8 @@ def analyze_bag(path: str | os.PathLike, progress: Progress | None = None) -> Ba
     Parameters
     ----------
     path : str or os.PathLike
-        An ``.mcap`` file written by ``bag_recorder`` (or ``BagWriter``); one without
-        summary is read from its closed chunks, with a warning.
+        An ``.mcap`` file written by ``bag_recorder`` (or ``BagWriter``), or a bag
+        directory; a file without summary is read from its closed chunks, with a warning.
     progress : callable, optional
         ``progress(fraction, phase)``, fraction in [0, 1], from a helper thread too.
 
@@ -459,11 +551,17 @@ def analyze_bag(path: str | os.PathLike, progress: Progress | None = None) -> Ba
         The file is no MCAP file, holds no readable ``/actuator/state`` or
         ``/actuator/command`` messages, or a topic of the contract has another type.
     """
-    p = check_bag_file(path)
+    files = _bag_paths(path)
+    directory = is_bag_directory(path)
+    p = Path(path) if directory else files[0]
     warnings: list[str] = []
-    summary = read_summary(p)
-    complete = summary is not None
-    scan, counts, raw = _scan(p, progress)
+    complete = all(read_summary(f) is not None for f in files)
+    scan, counts, raw = _scan(files if directory else p, progress)
+    if directory:
+        for extra in unlisted_files(path):
+            warnings.append(f"{extra.name} is in the bag directory but not in its metadata.yaml "
+                            f"(a file being written when the recorder stopped?): left out; "
+                            f"hosm-bag recover {extra} makes a complete file of it")
     if not complete:
         warnings.append(f"incomplete file ({scan.stop}): analysed the {scan.messages_read} "
                         "messages of its closed chunks; run hosm-bag recover")
@@ -474,24 +572,28 @@ def analyze_bag(path: str | os.PathLike, progress: Progress | None = None) -> Ba
         warnings.append(problem)
 
     topics: dict[str, dict[str, Any]] = {}
-    skipped: list[dict[str, Any]] = []
     for channel in scan.channels.values():
         schema = scan.schemas.get(channel.schema_id)
         typ = schema.name if schema is not None else ""
+        if channel.topic in topics:  # the same topic in another file of a bag directory
+            topics[channel.topic]["messages"] += counts.get(channel.id, 0)
+            continue
         entry = {"type": typ, "messages": counts.get(channel.id, 0)}
         topics[channel.topic] = entry
         expected = EXPECTED_TYPES.get(channel.topic)
-        if channel.topic not in DEFAULT_TOPICS:
-            skipped.append({"topic": channel.topic, **entry})
-        elif expected is not None and typ != expected:
+        if channel.topic in DEFAULT_TOPICS and expected is not None and typ != expected:
             raise BagFileError(f"{p}: topic {channel.topic} has type {typ or '(no schema)'}, "
                                f"expected {expected}")
+    skipped = [{"topic": t, **entry} for t, entry in topics.items() if t not in DEFAULT_TOPICS]
     for topic, what in ((STATE_TOPIC, "states"), (COMMAND_TOPIC, "commands")):
         if not topics.get(topic, {}).get("messages"):
             found = ", ".join(sorted(topics)) or "none"
             reason = f" ({scan.stop})" if not scan.complete else ""
+            replay = [t for t, e in topics.items() if t != topic and e["type"] == EXPECTED_TYPES[topic]]
+            hint = (f"; {', '.join(replay)} is a replay's output? hosm-analyze --compare ORIGINAL {p}"
+                    if replay and topic == COMMAND_TOPIC else "")
             raise BagFileError(f"{p}: no readable {topic} messages{reason}; nothing to analyse "
-                               f"without the {what} (topics: {found})")
+                               f"without the {what} (topics: {found}){hint}")
 
     settings = parse_settings(next((m.metadata for m in reversed(scan.metadata)
                                     if m.name == SETTINGS_METADATA), None))
@@ -583,11 +685,11 @@ def export_csv(path: str | os.PathLike, directory: str | os.PathLike,
     """
     from mcap_ros2.decoder import DecoderFactory
 
-    p = check_bag_file(path)
+    files = _bag_paths(path)
     out_dir = Path(directory)
     out_dir.mkdir(parents=True, exist_ok=True)
     wanted = None if topics is None else set(topics)
-    scan = McapScan(p, salvage=False)
+    scan = _BagScan(files) if is_bag_directory(path) else McapScan(files[0], salvage=False)
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
     rows: dict[str, list[tuple[int, int, dict]]] = {}
@@ -632,3 +734,230 @@ def export_csv(path: str | os.PathLike, directory: str | os.PathLike,
                 w.writerow([log_time, publish_time, *fields.values()])
         written.append(file)
     return written, [f"{t}: {why}" for t, why in left_out.items()]
+
+
+# --- replay comparison ---------------------------------------------------------------
+
+COMMAND_TYPE = EXPECTED_TYPES[COMMAND_TOPIC]
+STATUS_TYPE = EXPECTED_TYPES[STATUS_TOPIC]
+U_LIMIT = 10.0  # V, +-: saturation without a status (ControllerParams.u_max default)
+PHASE_NAMES = ("reaching", "converging", "holding", "fault")  # ControllerStatus.PHASE_*
+
+
+@dataclass
+class CommandComparison:
+    """A recorded run's commands against a replay's (SI units; None = not measurable).
+
+    Differences are replayed minus original, over the samples both have.
+    """
+
+    original: str
+    replayed: str
+    command_topics: tuple[str, str]  # (original, replayed)
+    status_topics: tuple[str | None, str | None]
+    samples_original: int
+    samples_replayed: int
+    matched: int  # samples with a command in both
+    mean_abs_du_p_v: float | None
+    max_abs_du_p_v: float | None
+    corr_u_p: float | None
+    mean_abs_du_n_v: float | None
+    max_abs_du_n_v: float | None
+    corr_u_n: float | None
+    chattering_original_v: float | None  # mean |u_k - u_(k-1)| over both inputs (metrics')
+    chattering_replayed_v: float | None
+    saturated_original: float | None  # fraction of the matched samples
+    saturated_replayed: float | None
+    phases_replayed: dict[str, float]  # phase name -> fraction of the replayed statuses
+    faults_replayed: int  # statuses with PHASE_FAULT (safe command)
+    first_holding_s: float | None  # s after the first matched sample, when phase (iii) began
+    surface_rms_replayed: float | None  # m/s^2, over the replayed statuses
+    surface_max_abs_replayed: float | None
+    surface_rms_original: float | None
+    settings_original: dict[str, Any]
+    settings_replayed: dict[str, Any]
+    warnings: list[str]
+    signals: dict[str, np.ndarray] = field(repr=False)  # aligned: t, sample, u_*_original/replayed
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out.pop("signals")
+        return out
+
+
+def _topic_of(path, topics: dict, wanted: str | None, type_name: str, default: str,
+              prefer_other: bool, what: str) -> str | None:
+    """The topic of ``type_name`` to read: ``wanted``, else the only one (preferring one
+    that is not ``default`` when ``prefer_other``), else ``default`` if present."""
+    if wanted is not None:
+        if wanted not in topics:
+            raise BagFileError(f"{path}: no topic {wanted} (topics: {', '.join(sorted(topics)) or 'none'})")
+        if topics[wanted].type != type_name:
+            raise BagFileError(f"{path}: {wanted} has type {topics[wanted].type}, not {type_name}")
+        return wanted
+    candidates = sorted(t for t, info in topics.items() if info.type == type_name and info.message_count)
+    others = [t for t in candidates if t != default]
+    if prefer_other and len(others) == 1:
+        return others[0]
+    if prefer_other and len(others) > 1:
+        raise BagFileError(f"{path}: several {type_name} topics ({', '.join(others)}); "
+                           f"name the replayed {what} (--{what}-topic)")
+    return default if default in candidates else (candidates[0] if len(candidates) == 1 else None)
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    if a.size < 2 or np.std(a) == 0.0 or np.std(b) == 0.0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def _chattering(u_p: np.ndarray, u_n: np.ndarray) -> float | None:
+    if u_p.size < 2:
+        return None
+    return float(np.mean((np.abs(np.diff(u_p)) + np.abs(np.diff(u_n))) / 2.0))
+
+
+def _commands(path, topic: str, status_topic: str | None):
+    """Samples (sorted, unique), stamps (ns), u_p, u_n, and the statuses by sample."""
+    wanted = [topic] + ([status_topic] if status_topic else [])
+    try:
+        bag = read_bag(path, wanted)
+    except BagReadError as exc:
+        raise BagFileError(f"{exc}; run hosm-bag recover first") from None
+    samples, commands = _first_by_sample(bag.get(topic, []))
+    stamps = np.fromiter((m.header.stamp.sec * _NS + m.header.stamp.nanosec for m in commands),
+                         dtype=np.int64, count=len(commands))
+    u_p = np.fromiter((m.u_p for m in commands), float, len(commands))
+    u_n = np.fromiter((m.u_n for m in commands), float, len(commands))
+    status = _first_by_sample(bag.get(status_topic, [])) if status_topic else (np.zeros(0, np.uint64), [])
+    return samples.astype(np.int64), stamps, u_p, u_n, status
+
+
+def compare_bags(original: str | os.PathLike, replayed: str | os.PathLike, *,
+                 command_topic: str | None = None, status_topic: str | None = None) -> CommandComparison:
+    """The commands of ``replayed`` (a controller replayed on ``original``'s states and
+    references) against those of ``original``, sample by sample.
+
+    Parameters
+    ----------
+    original : str or os.PathLike
+        The recorded run (``.mcap`` or bag directory): ``/actuator/command`` and, if
+        recorded, ``/controller/status``.
+    replayed : str or os.PathLike
+        The replay's recording. Its commands are on ``command_topic``, by default the
+        only ``hosm_ros_msgs/ValveCommand`` topic other than ``/actuator/command`` (e.g.
+        ``/replay/command``), else ``/actuator/command``; its statuses likewise on
+        ``status_topic`` (``ControllerStatus``; optional).
+
+    Raises
+    ------
+    BagFileError
+        A bag is unreadable or incomplete, a topic is missing or of another type, no
+        sample is in both, or the replayed topic is ambiguous.
+    """
+    infos = []
+    for path in (original, replayed):
+        _bag_paths(path)  # the clear error for a missing file, a directory, not MCAP
+        try:
+            infos.append(bag_topics(path)[0])
+        except BagReadError as exc:
+            raise BagFileError(str(exc)) from None
+    warnings: list[str] = []
+    orig_cmd = _topic_of(original, infos[0], None, COMMAND_TYPE, COMMAND_TOPIC, False, "command")
+    if orig_cmd is None:
+        raise BagFileError(f"{original}: no {COMMAND_TYPE} messages (topics: {', '.join(sorted(infos[0])) or 'none'})")
+    rep_cmd = _topic_of(replayed, infos[1], command_topic, COMMAND_TYPE, COMMAND_TOPIC, True, "command")
+    if rep_cmd is None:
+        raise BagFileError(f"{replayed}: no {COMMAND_TYPE} messages (topics: {', '.join(sorted(infos[1])) or 'none'})")
+    orig_st = _topic_of(original, infos[0], None, STATUS_TYPE, STATUS_TOPIC, False, "status")
+    rep_st = _topic_of(replayed, infos[1], status_topic, STATUS_TYPE, STATUS_TOPIC, True, "status")
+    if rep_st is None:
+        warnings.append(f"{replayed}: no {STATUS_TYPE} topic: no phase or surface summary")
+    if Path(original).resolve() == Path(replayed).resolve() and orig_cmd == rep_cmd:
+        warnings.append("the two bags and topics are the same: the differences are 0 by construction")
+
+    o_samples, o_stamps, o_up, o_un, (o_st_samples, o_statuses) = _commands(original, orig_cmd, orig_st)
+    r_samples, _, r_up, r_un, (r_st_samples, r_statuses) = _commands(replayed, rep_cmd, rep_st)
+    common, o_idx, r_idx = np.intersect1d(o_samples, r_samples, assume_unique=True, return_indices=True)
+    if common.size == 0:
+        raise BagFileError(f"no sample is in both {original} ({orig_cmd}: {o_samples.size} commands) and "
+                           f"{replayed} ({rep_cmd}: {r_samples.size} commands): was {replayed} "
+                           f"replayed from {original}?")
+    only_o, only_r = o_samples.size - common.size, r_samples.size - common.size
+    if only_o:
+        warnings.append(f"{only_o} original command(s) have no replayed command (samples the "
+                        "replay lost or did not reach)")
+    if only_r:
+        warnings.append(f"{only_r} replayed command(s) answer samples the original has no command for")
+    up0, un0, up1, un1 = o_up[o_idx], o_un[o_idx], r_up[r_idx], r_un[r_idx]
+    du_p, du_n = up1 - up0, un1 - un0
+
+    def saturated(st_samples, statuses, u_p, u_n) -> np.ndarray:
+        if len(statuses):
+            idx = np.searchsorted(st_samples.astype(np.int64), common)
+            idx = np.minimum(idx, len(statuses) - 1)
+            have = st_samples.astype(np.int64)[idx] == common
+            flags = np.array([bool(statuses[i].saturated) for i in idx], bool)
+            by_u = (np.abs(u_p) >= U_LIMIT) | (np.abs(u_n) >= U_LIMIT)
+            return np.where(have, flags, by_u)
+        return (np.abs(u_p) >= U_LIMIT) | (np.abs(u_n) >= U_LIMIT)
+
+    sat0 = saturated(o_st_samples, o_statuses, up0, un0)
+    sat1 = saturated(r_st_samples, r_statuses, up1, un1)
+    t_ns = o_stamps[o_idx]
+    t = (t_ns - t_ns[0]) / _NS
+
+    phases: dict[str, float] = {}
+    faults = 0
+    first_holding = None
+    surface_rms = surface_max = None
+    surface_replayed = np.full(common.size, np.nan)
+    if len(r_statuses):
+        phase = np.array([int(m.phase) for m in r_statuses], np.int64)
+        for value, name in enumerate(PHASE_NAMES):
+            phases[name] = float(np.count_nonzero(phase == value) / phase.size)
+        faults = int(np.count_nonzero(phase == len(PHASE_NAMES) - 1))
+        surface = np.array([float(m.surface) for m in r_statuses], float)
+        valid = phase != len(PHASE_NAMES) - 1
+        if np.any(valid):
+            surface_rms = float(np.sqrt(np.mean(surface[valid] ** 2)))
+            surface_max = float(np.max(np.abs(surface[valid])))
+        holding = np.nonzero(phase == 2)[0]
+        if holding.size:
+            stamp = r_statuses[int(holding[0])].header.stamp
+            first_holding = (stamp.sec * _NS + stamp.nanosec - int(t_ns[0])) / _NS
+        idx = np.searchsorted(r_st_samples.astype(np.int64), common)
+        idx = np.minimum(idx, len(r_statuses) - 1)
+        have = r_st_samples.astype(np.int64)[idx] == common
+        surface_replayed = np.where(have, surface[idx], np.nan)
+    surface_original = np.full(common.size, np.nan)
+    surface_rms_original = None
+    if len(o_statuses):
+        o_phase = np.array([int(m.phase) for m in o_statuses], np.int64)
+        o_surface = np.array([float(m.surface) for m in o_statuses], float)
+        valid = o_phase != len(PHASE_NAMES) - 1
+        if np.any(valid):
+            surface_rms_original = float(np.sqrt(np.mean(o_surface[valid] ** 2)))
+        idx = np.minimum(np.searchsorted(o_st_samples.astype(np.int64), common), len(o_statuses) - 1)
+        have = o_st_samples.astype(np.int64)[idx] == common
+        surface_original = np.where(have, o_surface[idx], np.nan)
+
+    settings = [parse_settings(read_metadata(path).get(SETTINGS_METADATA)) for path in (original, replayed)]
+    return CommandComparison(
+        original=str(original), replayed=str(replayed),
+        command_topics=(orig_cmd, rep_cmd), status_topics=(orig_st, rep_st),
+        samples_original=int(o_samples.size), samples_replayed=int(r_samples.size),
+        matched=int(common.size),
+        mean_abs_du_p_v=float(np.mean(np.abs(du_p))), max_abs_du_p_v=float(np.max(np.abs(du_p))),
+        corr_u_p=_corr(up0, up1),
+        mean_abs_du_n_v=float(np.mean(np.abs(du_n))), max_abs_du_n_v=float(np.max(np.abs(du_n))),
+        corr_u_n=_corr(un0, un1),
+        chattering_original_v=_chattering(up0, un0), chattering_replayed_v=_chattering(up1, un1),
+        saturated_original=float(np.mean(sat0)), saturated_replayed=float(np.mean(sat1)),
+        phases_replayed=phases, faults_replayed=faults, first_holding_s=first_holding,
+        surface_rms_replayed=surface_rms, surface_max_abs_replayed=surface_max,
+        surface_rms_original=surface_rms_original,
+        settings_original=settings[0], settings_replayed=settings[1], warnings=warnings,
+        signals={"t": t, "sample": common, "u_p_original": up0, "u_n_original": un0,
+                 "u_p_replayed": up1, "u_n_replayed": un1, "du_p": du_p, "du_n": du_n,
+                 "surface_original": surface_original, "surface_replayed": surface_replayed})

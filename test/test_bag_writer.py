@@ -277,7 +277,11 @@ def test_file_layout_is_rosbag2s(bag_file):
     counts = {t['topic_metadata']['name']: t['message_count'] for t in info['topics_with_message_count']}
     assert counts == {t: len(v) for t, v in written.items()}
     for t in info['topics_with_message_count']:
-        assert yaml.safe_load(t['topic_metadata']['offered_qos_profiles'])[1]['depth'] == 5
+        # BagMetadata v9 (Jazzy's yaml.hpp) holds the QoS as a YAML sequence, not as text;
+        # the channel metadata keeps the text (the storage plugin's format).
+        offers = t['topic_metadata']['offered_qos_profiles']
+        assert isinstance(offers, list) and offers[1]['depth'] == 5
+        assert offers == yaml.safe_load(by_topic[t['topic_metadata']['name']].metadata['offered_qos_profiles'])
 
 
 def test_mcap_ros2_reads_back_every_field(bag_file):

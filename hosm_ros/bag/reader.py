@@ -6,13 +6,19 @@ the per-sample arrays :func:`hosm_ros.core.metrics.compute_metrics` takes.
 
 A file whose writer was killed has no summary; ``recover=True`` then reads, in file
 order, every record of its closed chunks (the open chunk at the kill is lost).
+
+Every function that takes a path also takes a rosbag2 bag directory (``metadata.yaml``
+beside the ``.mcap`` files, :mod:`hosm_ros.bag.directory`): the files it names are read
+one after the other, as one recording.
 """
 
 from __future__ import annotations
 
+import heapq
 import os
 import struct
 from collections import defaultdict
+from dataclasses import dataclass
 from typing import Any, Iterable, Iterator
 
 import numpy as np
@@ -32,6 +38,9 @@ __all__ = [
     "CLOCK_TOPIC",
     "DEFAULT_TOPICS",
     "BagReadError",
+    "BagTopic",
+    "bag_topics",
+    "iter_raw_messages",
     "read_bag",
     "read_metadata",
     "sample_from_cdr",
@@ -123,9 +132,20 @@ def _iter_raw(path: str | os.PathLike, topics: Iterable[str] | None,
                 yield schemas.get(channel.schema_id), channel, record
 
 
+def _files(path: str | os.PathLike) -> list:
+    from .directory import bag_files  # the directory module imports this one's package
+
+    return bag_files(path)
+
+
 def _iter_decoded(path, topics, recover) -> Iterator[tuple[str, int, Any]]:
+    for file in _files(path):
+        yield from _iter_decoded_file(file, topics, recover)
+
+
+def _iter_decoded_file(path, topics, recover) -> Iterator[tuple[str, int, Any]]:
     factory = DecoderFactory()
-    decoders: dict[int, Any] = {}
+    decoders: dict[int, Any] = {}  # by channel id: one file's ids only
     for schema, channel, message in _iter_raw(path, topics, recover):
         decode = decoders.get(channel.id)
         if decode is None:
@@ -145,7 +165,7 @@ def read_bag(path: str | os.PathLike, topics: Iterable[str] | None = None, *,
     Parameters
     ----------
     path : str or os.PathLike
-        An ``.mcap`` file.
+        An ``.mcap`` file, or a bag directory.
     topics : iterable of str, optional
         Only these topics (default: all).
     recover : bool
@@ -169,7 +189,15 @@ def read_bag(path: str | os.PathLike, topics: Iterable[str] | None = None, *,
 
 
 def read_metadata(path: str | os.PathLike, *, recover: bool = False) -> dict[str, dict[str, str]]:
-    """The MCAP metadata records of the file: name to key/value map (last record wins)."""
+    """The MCAP metadata records of the file (or of the files of a bag directory, in
+    order): name to key/value map (last record wins)."""
+    out: dict[str, dict[str, str]] = {}
+    for file in _files(path):
+        out.update(_read_metadata_file(file, recover))
+    return out
+
+
+def _read_metadata_file(path, recover: bool) -> dict[str, dict[str, str]]:
     out: dict[str, dict[str, str]] = {}
     with open(path, "rb") as stream:
         try:
@@ -188,6 +216,92 @@ def read_metadata(path: str | os.PathLike, *, recover: bool = False) -> dict[str
             if isinstance(record, Metadata):
                 out[record.name] = dict(record.metadata)
     return out
+
+
+# --- raw messages, for playback ---------------------------------------------------------
+
+@dataclass(frozen=True)
+class BagTopic:
+    """One topic of a bag, from its files' summaries."""
+
+    topic: str
+    type: str  # pkg/msg/Type (the schema name)
+    offered_qos_profiles: str  # YAML text of the channel metadata ("" if none)
+    type_hash: str  # RIHS01_... ("" if none)
+    message_count: int  # over all files
+    message_encoding: str
+
+
+def _summary_of(path) -> Any:
+    with open(path, "rb") as stream:
+        try:
+            summary = make_reader(stream).get_summary()
+        except (McapError, EOFError, ValueError, struct.error) as exc:
+            raise BagReadError(f"{os.fspath(path)}: no readable MCAP summary ({exc}); "
+                               f"hosm-bag recover {os.fspath(path)} makes a complete file") from None
+    if summary is None or summary.statistics is None:
+        raise BagReadError(f"{os.fspath(path)}: no MCAP summary (was the recorder killed?); "
+                           f"hosm-bag recover {os.fspath(path)} makes a complete file")
+    return summary
+
+
+def bag_topics(path: str | os.PathLike) -> tuple[dict[str, BagTopic], int | None, int | None]:
+    """The topics of a bag (file or bag directory) and its first and last log times, ns.
+
+    Every file must be complete (summary with statistics). The first file that has a
+    topic gives its type, QoS and hash. Times are None for a bag without messages.
+
+    Raises
+    ------
+    BagReadError
+        A file has no summary (``hosm-bag recover`` makes one).
+    """
+    topics: dict[str, BagTopic] = {}
+    counts: dict[str, int] = defaultdict(int)
+    start = end = None
+    for file in _files(path):
+        summary = _summary_of(file)
+        stats = summary.statistics
+        for channel in summary.channels.values():
+            counts[channel.topic] += stats.channel_message_counts.get(channel.id, 0)
+            if channel.topic not in topics:
+                schema = summary.schemas.get(channel.schema_id)
+                topics[channel.topic] = BagTopic(
+                    channel.topic, schema.name if schema is not None else "",
+                    channel.metadata.get("offered_qos_profiles", ""),
+                    channel.metadata.get("topic_type_hash", ""), 0, channel.message_encoding)
+        if stats.message_count:
+            start = stats.message_start_time if start is None else min(start, stats.message_start_time)
+            end = stats.message_end_time if end is None else max(end, stats.message_end_time)
+    out = {t: BagTopic(i.topic, i.type, i.offered_qos_profiles, i.type_hash, counts[t],
+                       i.message_encoding) for t, i in topics.items()}
+    return out, start, end
+
+
+def _iter_file_raw(path, topics: list[str] | None, start_ns: int | None):
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        for _, channel, message in reader.iter_messages(topics=topics, start_time=start_ns,
+                                                        log_time_order=True):
+            yield message.log_time, channel.topic, message.publish_time, message.data
+
+
+def iter_raw_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
+                      start_ns: int | None = None) -> Iterator[tuple[int, str, int, bytes]]:
+    """``(log_time, topic, publish_time, data)`` of a bag in log-time order, undecoded.
+
+    Streams (a chunk at a time per file); the files of a bag directory are merged by log
+    time. ``start_ns``: only messages logged at or after it. Files must be complete.
+    """
+    wanted = None if topics is None else sorted(set(topics))
+    files = _files(path)
+    for file in files:
+        _summary_of(file)  # a clear error before the first message, not in the middle
+    streams = [_iter_file_raw(f, wanted, start_ns) for f in files]
+    if len(streams) == 1:
+        yield from streams[0]
+    else:
+        yield from heapq.merge(*streams, key=lambda item: item[0])
 
 
 # --- signals -----------------------------------------------------------------------
@@ -236,11 +350,16 @@ def _column(messages: list, idx: np.ndarray, getter, dtype=float, missing=np.nan
     return out
 
 
-def signals_from_bag(path: str | os.PathLike, *, recover: bool = False) -> dict[str, Any]:
+def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
+                     command_topic: str = COMMAND_TOPIC,
+                     status_topic: str = STATUS_TOPIC) -> dict[str, Any]:
     """Per-sample signals of a recorded run, aligned on the state's ``sample`` counter.
 
     One entry per ``/actuator/state`` sample that has an ``/actuator/command``
     answering it (same ``sample``), sorted by sample; a sample seen twice counts once.
+    ``command_topic`` and ``status_topic`` name other topics of those types (a
+    controller replayed with remapped outputs, e.g. ``/replay/command``); the keys
+    below are the same.
 
     Returns
     -------
@@ -265,8 +384,16 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False) -> dict[
         ``missing_commands`` = 0 is returned; without ``/actuator/command`` no sample
         is dropped.
     """
-    topics = (STATE_TOPIC, COMMAND_TOPIC, REFERENCE_TOPIC, STATUS_TOPIC, TRUTH_TOPIC)
+    topics = (STATE_TOPIC, command_topic, REFERENCE_TOPIC, status_topic, TRUTH_TOPIC)
     bag = read_bag(path, topics, recover=recover)
+    if command_topic != COMMAND_TOPIC:
+        bag.pop(COMMAND_TOPIC, None)
+        if command_topic in bag:
+            bag[COMMAND_TOPIC] = bag.pop(command_topic)
+    if status_topic != STATUS_TOPIC:
+        bag.pop(STATUS_TOPIC, None)
+        if status_topic in bag:
+            bag[STATUS_TOPIC] = bag.pop(status_topic)
     out: dict[str, Any] = {}
     if not bag.get(STATE_TOPIC):
         out["missing_commands"] = 0

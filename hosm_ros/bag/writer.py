@@ -13,12 +13,21 @@ PlotJuggler, ``mcap_ros2`` and ``rosbags`` open it:
 * chunked, uncompressed (rosbag2's default; it also reads zstd chunks, see
   ``compression``), with message indexes, chunk indexes and a Statistics record;
 * metadata record ``hosm_ros`` (the run settings, written at once) and, on
-  :meth:`BagWriter.close`, ``rosbag2`` / ``serialized_metadata`` (BagMetadata v9 YAML).
+  :meth:`BagWriter.close`, ``rosbag2`` / ``serialized_metadata`` (BagMetadata v9 YAML,
+  :meth:`BagWriter.rosbag2_info`; in v9 ``offered_qos_profiles`` is a YAML sequence
+  there, while the channel metadata keeps it as YAML text).
 
 Crash safety: a file path is written unbuffered, so each chunk reaches the operating
 system the moment it closes. A killed process loses only the open chunk, at most
 :data:`CHUNK_SIZE` bytes or :data:`MAX_CHUNK_AGE_S` seconds of data; the closed chunks
 can be read back with ``mcap.stream_reader.StreamReader``.
+
+Write failures (a full disk, ``ENOSPC``; a file size limit, ``EFBIG``; an I/O error):
+the first ``OSError`` from the file ends the writer. It raises :class:`BagWriteError`
+(an ``OSError`` with the path and :attr:`BagWriter.messages_on_disk`, the messages
+of the chunks that were closed before it), closes the file without trying to write
+anything more, and refuses further writes; ``close()`` is then a no-op. What reached
+the disk is a file without summary: ``hosm-bag recover`` rewrites its closed chunks.
 
 This module imports no ROS package.
 """
@@ -45,6 +54,7 @@ __all__ = [
     "ROSBAG2_METADATA",
     "DURATION_INFINITE_NS",
     "CompressionType",
+    "BagWriteError",
     "QosProfile",
     "qos_profiles_yaml",
     "BagWriter",
@@ -73,6 +83,10 @@ ROS_DISTRO = "jazzy"
 
 # RMW_DURATION_INFINITE, ns: what Jazzy RMWs report for "no deadline/lifespan/lease".
 DURATION_INFINITE_NS = 2**63 - 1
+# Bytes a message adds to the file besides its data: its Message record's opcode 1,
+# length 8, channel id 2, sequence 4, log and publish time 8 + 8, and its entry in the
+# chunk's message index, 16 (log time, offset). Used to count the open chunk's size.
+MESSAGE_RECORD_OVERHEAD = 31 + 16
 
 Output = Union[str, os.PathLike, IO[bytes]]
 
@@ -125,6 +139,33 @@ def qos_profiles_yaml(profiles: Sequence[QosProfile]) -> str:
             f"  liveliness_lease_duration:{_duration_yaml(p.liveliness_lease_duration_ns, '  ')}\n"
             f"  avoid_ros_namespace_conventions: {'true' if p.avoid_ros_namespace_conventions else 'false'}")
     return "\n".join(items)
+
+
+class BagWriteError(OSError):
+    """Writing the bag failed (disk full, file too large, I/O error); the writer is closed.
+
+    An ``OSError`` with the ``errno`` and ``strerror`` of the cause, ``filename`` the
+    file being written, and ``messages_on_disk``: messages in the chunks closed before
+    the failure (what ``hosm-bag recover`` gets back; more if the cut chunk is salvaged).
+    """
+
+    def __init__(self, cause: OSError, filename: str, messages_on_disk: int, messages: int):
+        super().__init__(cause.errno, cause.strerror or str(cause), filename)
+        self.cause = cause
+        self.messages_on_disk = int(messages_on_disk)
+        self.messages = int(messages)  # given to the writer, including the lost ones
+
+
+def _qos_sequence(qos_text: str) -> list:
+    """The channel's ``offered_qos_profiles`` text as the YAML sequence v9 metadata holds."""
+    value = yaml.safe_load(qos_text) if qos_text.strip() else []
+    return value if isinstance(value, list) else []
+
+
+def dump_rosbag2_metadata(info: Mapping) -> str:
+    """``metadata.yaml`` / ``serialized_metadata`` text of a ``rosbag2_bagfile_information``."""
+    return yaml.safe_dump({"rosbag2_bagfile_information": dict(info)}, sort_keys=False,
+                          default_flow_style=False, width=10**6)
 
 
 class _UnbufferedSink:
@@ -217,20 +258,29 @@ class BagWriter:
             self._file_name = Path(getattr(output, "name", "") or "recording.mcap").name
         self._writer = Writer(self._sink, chunk_size=int(chunk_size), compression=compression,
                               index_types=IndexType.ALL)
-        self._writer.start(profile=PROFILE, library=LIBRARY)
         self._compression = compression
         self._schema_ids: dict[str, int] = {}  # pkg/msg/Type -> schema id
+        self._definitions: dict[str, str] = {}  # pkg/msg/Type -> schema text
         self._channels: dict[str, int] = {}  # topic -> channel id
         self._topic_info: dict[str, tuple[str, str, str]] = {}  # topic -> type, qos, hash
         self._counts: dict[str, int] = {}
         self._first_ns: int | None = None
         self._last_ns: int | None = None
         self._open_since: float | None = None  # monotonic time of the open chunk's 1st msg
+        self._open_bytes = 0  # bytes of the messages in the open chunk (records, no index)
+        self._total = 0  # messages given to add()
+        self._on_disk = 0  # messages in the chunks closed so far
         self._closed = False
+        self._failed: BagWriteError | None = None
         # The hot path: bound once.
         self._add_message = self._writer.add_message
         self._tell = self._sink.tell
-        self._writer.add_metadata(SETTINGS_METADATA, dict(self._settings))
+        self._path = str(getattr(self._sink, "name", "") or self._file_name)
+        try:
+            self._writer.start(profile=PROFILE, library=LIBRARY)
+            self._writer.add_metadata(SETTINGS_METADATA, dict(self._settings))
+        except OSError as exc:
+            raise self._fail(exc) from exc
         self._mark = self._tell()  # stream position after the last record written out
 
     # --- topics ----------------------------------------------------------------------
@@ -275,17 +325,29 @@ class BagWriter:
                                  f"not {full_type}")
             return self._channels[topic]
         schema_id = self._schema_ids.get(full_type)
+        text = None
         if schema_id is None:
             text = definition if definition is not None else message_definition(
                 full_type, self._prefixes)
-            schema_id = self._writer.register_schema(full_type, SCHEMA_ENCODING,
-                                                     text.encode("utf-8"))
-            self._schema_ids[full_type] = schema_id
         qos_text = qos_profiles if isinstance(qos_profiles, str) else qos_profiles_yaml(
             list(qos_profiles))
-        channel_id = self._writer.register_channel(
-            topic, MESSAGE_ENCODING, schema_id,
-            {"offered_qos_profiles": qos_text, "topic_type_hash": str(type_hash)})
+        try:
+            # Into the open chunk (and the summary), like the messages.
+            if schema_id is None:
+                schema_id = self._writer.register_schema(full_type, SCHEMA_ENCODING,
+                                                         text.encode("utf-8"))
+                self._schema_ids[full_type] = schema_id
+                self._definitions[full_type] = text
+            channel_id = self._writer.register_channel(
+                topic, MESSAGE_ENCODING, schema_id,
+                {"offered_qos_profiles": qos_text, "topic_type_hash": str(type_hash)})
+        except OSError as exc:
+            raise self._fail(exc) from exc
+        if self._tell() != self._mark:  # a chunk closed
+            self._mark = self._tell()
+            self._open_bytes = 0
+            self._open_since = None
+            self._on_disk = self._total
         self._channels[topic] = channel_id
         self._topic_info[topic] = (full_type, qos_text, str(type_hash))
         self._counts[topic] = 0
@@ -301,9 +363,65 @@ class BagWriter:
         """Messages written so far, per topic."""
         return dict(self._counts)
 
+    def topic_record(self, topic: str) -> dict[str, str]:
+        """What :meth:`add_topic` stored for ``topic``: ``type``, ``qos`` (YAML text),
+        ``type_hash`` and ``definition`` (schema text); to register it in another file."""
+        type_name, qos_text, type_hash = self._topic_info[topic]
+        return {"type": type_name, "qos": qos_text, "type_hash": type_hash,
+                "definition": self._definitions[type_name]}
+
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def failed(self) -> BagWriteError | None:
+        """The write error that ended the writer, or None."""
+        return self._failed
+
+    @property
+    def path(self) -> str:
+        """The file written (its name for a stream without one)."""
+        return self._path
+
+    @property
+    def message_count(self) -> int:
+        """Messages given to :meth:`add` (all topics)."""
+        return self._total
+
+    @property
+    def messages_on_disk(self) -> int:
+        """Messages in the chunks closed so far (all of them once :meth:`close` is done)."""
+        return self._on_disk
+
+    @property
+    def start_ns(self) -> int | None:
+        """ns, the earliest log time written (None before the first message)."""
+        return self._first_ns
+
+    @property
+    def end_ns(self) -> int | None:
+        """ns, the latest log time written."""
+        return self._last_ns
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes of the file so far: what is on disk plus the messages of the open chunk
+        (without its message index and the summary that closing adds)."""
+        return self._tell() + self._open_bytes
+
+    def _fail(self, exc: OSError) -> BagWriteError:
+        """End the writer after a write error; the exception to raise."""
+        if self._failed is None:
+            self._failed = BagWriteError(exc, self._path, self._on_disk, self._total)
+            self._closed = True
+            self._channels = {}
+            if self._owns_sink:
+                try:
+                    self._sink.close()
+                except OSError:
+                    pass
+        return self._failed
 
     # --- messages --------------------------------------------------------------------
 
@@ -325,9 +443,14 @@ class BagWriter:
         sequence : int
             MCAP per-publisher counter (the DDS publication sequence number), or 0.
         """
-        self._add_message(self._channels[topic], log_time_ns, data,
-                          log_time_ns if publish_time_ns is None else publish_time_ns,
-                          sequence)
+        channel_id = self._channels[topic]
+        self._total += 1
+        try:
+            self._add_message(channel_id, log_time_ns, data,
+                              log_time_ns if publish_time_ns is None else publish_time_ns,
+                              sequence)
+        except OSError as exc:  # the chunk this message closed did not reach the disk
+            raise self._fail(exc) from exc
         self._counts[topic] += 1
         if self._first_ns is None or log_time_ns < self._first_ns:
             self._first_ns = log_time_ns
@@ -337,23 +460,35 @@ class BagWriter:
         if position != self._mark:  # the writer just closed a chunk (size reached)
             self._mark = position
             self._open_since = None
-        elif self._open_since is None:
-            self._open_since = time.monotonic()
-        elif time.monotonic() - self._open_since > self._max_chunk_age_s:
-            self.flush()
+            self._open_bytes = 0
+            self._on_disk = self._total
+        else:
+            self._open_bytes += len(data) + MESSAGE_RECORD_OVERHEAD
+            if self._open_since is None:
+                self._open_since = time.monotonic()
+            elif time.monotonic() - self._open_since > self._max_chunk_age_s:
+                self.flush()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write an MCAP metadata record (written at once, outside chunks)."""
         self._check_open()
-        self._writer.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+        try:
+            self._writer.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+        except OSError as exc:
+            raise self._fail(exc) from exc
         self._mark = self._tell()
 
     def flush(self) -> None:
         """Close the open chunk and hand everything written to the operating system."""
         self._check_open()
-        self._writer.flush()
+        try:
+            self._writer.flush()
+        except OSError as exc:
+            raise self._fail(exc) from exc
         self._mark = self._tell()
         self._open_since = None
+        self._open_bytes = 0
+        self._on_disk = self._total
 
     def flush_stale(self) -> bool:
         """Close the open chunk if it is older than ``max_chunk_age_s``; True if closed.
@@ -369,38 +504,57 @@ class BagWriter:
 
     # --- end -------------------------------------------------------------------------
 
-    def rosbag2_metadata(self) -> str:
-        """BagMetadata v9 YAML of what was written so far (rosbag2's ``serialized_metadata``)."""
-        start = self._first_ns or 0
-        duration = (self._last_ns - self._first_ns) if self._first_ns is not None else 0
-        total = sum(self._counts.values())
-        topics = [
+    def topics_with_message_count(self) -> list[dict]:
+        """rosbag2 v9 ``topics_with_message_count`` entries of this file, QoS as a sequence."""
+        return [
             {"topic_metadata": {"name": topic, "type": type_name, "serialization_format": MESSAGE_ENCODING,
-                                "offered_qos_profiles": qos, "type_description_hash": type_hash},
+                                "offered_qos_profiles": _qos_sequence(qos),
+                                "type_description_hash": type_hash},
              "message_count": self._counts[topic]}
             for topic, (type_name, qos, type_hash) in self._topic_info.items()
         ]
-        compression = "zstd" if self._compression is CompressionType.ZSTD else ""
-        metadata = {
-            "rosbag2_bagfile_information": {
-                "version": ROSBAG2_METADATA_VERSION,
-                "storage_identifier": "mcap",
-                "duration": {"nanoseconds": duration},
+
+    def file_information(self) -> dict:
+        """rosbag2 ``files`` entry of this file: path (name), starting time, duration, count."""
+        start = self._first_ns or 0
+        duration = (self._last_ns - self._first_ns) if self._first_ns is not None else 0
+        return {"path": self._file_name,
                 "starting_time": {"nanoseconds_since_epoch": start},
-                "message_count": total,
-                "topics_with_message_count": topics,
-                "compression_format": compression,
-                "compression_mode": "",
-                "relative_file_paths": [self._file_name],
-                "files": [{"path": self._file_name,
-                           "starting_time": {"nanoseconds_since_epoch": start},
-                           "duration": {"nanoseconds": duration},
-                           "message_count": total}],
-                "custom_data": dict(self._settings),
-                "ros_distro": ROS_DISTRO,
-            }
+                "duration": {"nanoseconds": duration},
+                "message_count": sum(self._counts.values())}
+
+    @property
+    def compression_format(self) -> str:
+        """rosbag2's ``compression_format`` for this file's chunks ("" or "zstd")."""
+        return "zstd" if self._compression is CompressionType.ZSTD else ""
+
+    @property
+    def settings(self) -> dict[str, str]:
+        return dict(self._settings)
+
+    def rosbag2_info(self) -> dict:
+        """``rosbag2_bagfile_information`` (BagMetadata v9) of this file alone."""
+        start = self._first_ns or 0
+        duration = (self._last_ns - self._first_ns) if self._first_ns is not None else 0
+        total = sum(self._counts.values())
+        return {
+            "version": ROSBAG2_METADATA_VERSION,
+            "storage_identifier": "mcap",
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": total,
+            "topics_with_message_count": self.topics_with_message_count(),
+            "compression_format": self.compression_format,
+            "compression_mode": "",
+            "relative_file_paths": [self._file_name],
+            "files": [self.file_information()],
+            "custom_data": dict(self._settings),
+            "ros_distro": ROS_DISTRO,
         }
-        return yaml.safe_dump(metadata, sort_keys=False, default_flow_style=False, width=10**6)
+
+    def rosbag2_metadata(self) -> str:
+        """BagMetadata v9 YAML of what was written so far (rosbag2's ``serialized_metadata``)."""
+        return dump_rosbag2_metadata(self.rosbag2_info())
 
     def close(self) -> None:
         """Write rosbag2's metadata, the summary (with Statistics) and the footer.
@@ -415,9 +569,11 @@ class BagWriter:
             self._writer.add_metadata(ROSBAG2_METADATA,
                                       {"serialized_metadata": self.rosbag2_metadata()})
             self._writer.finish()
-        finally:
-            if self._owns_sink:
-                self._sink.close()
+        except OSError as exc:
+            raise self._fail(exc) from exc
+        self._on_disk = self._total
+        if self._owns_sink:
+            self._sink.close()
 
     def _check_open(self) -> None:
         if self._closed:

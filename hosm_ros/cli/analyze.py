@@ -14,9 +14,19 @@ Examples
     hosm-analyze bags/siso.mcap bags/mimo.mcap        # side by side
     hosm-analyze bags/*.mcap --json                   # one JSON object per bag, per line
     hosm-analyze bags/siso.mcap --plot figs --csv csv # PNG figures, one CSV per topic
+    hosm-analyze bags/run                             # a bag directory (metadata.yaml)
+    hosm-analyze --compare bags/run.mcap bags/replay  # a replay's commands against the run's
+    hosm-analyze --compare bags/run.mcap bags/replay --plot figs   # both command traces
+
+A BAG is an ``.mcap`` file or a rosbag2 bag directory. ``--compare ORIGINAL REPLAYED``
+compares the commands of a controller replayed on ORIGINAL's states and references
+(``docs/replay.md``) with ORIGINAL's, sample by sample (:func:`hosm_ros.analysis.compare_bags`):
+mean and max |du|, correlation, chattering and saturation of both, the replayed
+controller's phases and surface.
 
 Exit status: 0 every bag analysed (an incomplete file is analysed from its closed
-chunks, with a warning), 1 some bags could not be, 2 none could be (or bad usage).
+chunks, with a warning), 1 some bags could not be, 2 none could be (or bad usage);
+``--compare``: 0 compared, 2 not.
 """
 
 from __future__ import annotations
@@ -30,11 +40,13 @@ import time
 from pathlib import Path
 from typing import Any, Callable, TextIO
 
-from ..analysis import BagAnalysis, analyze_bag, export_csv
+import numpy as np
+
+from ..analysis import PHASE_NAMES, BagAnalysis, CommandComparison, analyze_bag, compare_bags, export_csv
 from ..core.errors import HosmError
 from .sim import PAPER, format_table
 
-__all__ = ["ProgressBar", "build_parser", "format_report", "main"]
+__all__ = ["ProgressBar", "build_parser", "format_comparison", "format_report", "main"]
 
 PROG = "hosm-analyze"
 LABEL_WIDTH = 26  # the label column of hosm_ros.cli.sim.format_table
@@ -226,7 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog=PROG, description=__doc__.split("\n")[0].split(": ", 1)[1],
         epilog="Exit status: 0 all bags analysed, 1 some not, 2 none (or bad usage).")
-    ap.add_argument("bags", nargs="+", metavar="BAG", help="MCAP files (.mcap)")
+    ap.add_argument("bags", nargs="*", metavar="BAG", help="MCAP files (.mcap) or bag directories")
+    ap.add_argument("--compare", nargs=2, metavar=("ORIGINAL", "REPLAYED"),
+                    help="compare the commands of REPLAYED (a controller replayed on ORIGINAL's states "
+                         "and references) with ORIGINAL's, sample by sample")
+    ap.add_argument("--command-topic", metavar="TOPIC", help="--compare: REPLAYED's ValveCommand topic "
+                    "(default: the only one other than /actuator/command, e.g. /replay/command)")
+    ap.add_argument("--status-topic", metavar="TOPIC", help="--compare: REPLAYED's ControllerStatus "
+                    "topic (default: as --command-topic, e.g. /replay/status)")
     ap.add_argument("--json", action="store_true",
                     help="print one JSON object per bag and line (SI units; the metric keys of hosm-sim --json)")
     ap.add_argument("--plot", metavar="DIR", help="write the figures (PNG, mm/bar/V) to DIR: "
@@ -247,8 +266,127 @@ def _names(paths: list[str]) -> list[str]:
     return out
 
 
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{100.0 * value:.1f}"
+
+
+def format_comparison(c: CommandComparison) -> str:
+    """The text ``hosm-analyze --compare`` prints."""
+    width = 14
+    lines = [
+        f"original: {c.original} ({c.command_topics[0]})",
+        f"replayed: {c.replayed} ({c.command_topics[1]})",
+        f"samples:  {c.samples_original} original, {c.samples_replayed} replayed, {c.matched} in both",
+        "",
+    ]
+    flat = [_flatten(c.settings_original), _flatten(c.settings_replayed)]
+    # The replay's settings are what its recorder was told (the tuning changed, say);
+    # the run's own context (seed, start time, ...) only in the original is not shown.
+    shown = sorted(k for k in flat[1] if flat[0].get(k) != flat[1][k])
+    if shown:
+        lines.append("settings of the replay that differ from the original's (MCAP metadata 'hosm_ros')")
+        lines.append(f"{'':<{LABEL_WIDTH}}{'original':>{SETTINGS_WIDTH}}{'replayed':>{SETTINGS_WIDTH}}")
+        for key in shown:
+            lines.append(_row(key, [_setting(flat[0].get(key)), _setting(flat[1].get(key))], SETTINGS_WIDTH))
+        lines.append("")
+    lines.append("commands, replayed - original")
+    lines.append(f"{'':<{LABEL_WIDTH}}{'u_P':>{width}}{'u_N':>{width}}")
+    for label, p, n in (("mean |du| (V)", c.mean_abs_du_p_v, c.mean_abs_du_n_v),
+                        ("max |du| (V)", c.max_abs_du_p_v, c.max_abs_du_n_v),
+                        ("correlation", c.corr_u_p, c.corr_u_n)):
+        lines.append(_row(label, [_cell(p), _cell(n)], width))
+    lines.append("")
+    lines.append(f"{'':<{LABEL_WIDTH}}{'original':>{width}}{'replayed':>{width}}")
+    for label, a, b in (("chattering (V)", _cell(c.chattering_original_v), _cell(c.chattering_replayed_v)),
+                        ("saturated (%)", _pct(c.saturated_original), _pct(c.saturated_replayed)),
+                        ("surface RMS (m/s^2)", _cell(c.surface_rms_original), _cell(c.surface_rms_replayed))):
+        lines.append(_row(label, [a, b], width))
+    if c.phases_replayed:
+        phases = ", ".join(f"{name} {100.0 * c.phases_replayed.get(name, 0.0):.1f} %" for name in PHASE_NAMES)
+        holding = ("; phase (iii) from " + f"{c.first_holding_s:.3f} s" if c.first_holding_s is not None
+                   else "; never in phase (iii)")
+        lines.append("")
+        lines.append(f"replayed controller ({c.status_topics[1]}): {phases}{holding}; "
+                     f"max |S| {_cell(c.surface_max_abs_replayed)} m/s^2; {c.faults_replayed} safe command(s)")
+    lines.append("(open loop: the replayed controller saw the recorded states, not the ones its "
+                 "commands would have produced)")
+    return "\n".join(lines)
+
+
+def _plot_comparison(c: CommandComparison, directory: str) -> list:
+    """Both command traces overlaid (the inputs figure), the surfaces, and du."""
+    from ..plotting import Run, plot_figures
+
+    s = c.signals
+    runs = []
+    for which in ("original", "replayed"):
+        signals = {"t": s["t"], "u_p": s[f"u_p_{which}"], "u_n": s[f"u_n_{which}"]}
+        if np.any(np.isfinite(s[f"surface_{which}"])):
+            signals["surface"] = s[f"surface_{which}"]
+        runs.append(Run(which, signals, pressure_controlled=False))
+    if "surface" not in runs[0].signals or "surface" not in runs[1].signals:
+        for run in runs:
+            run.signals.pop("surface", None)
+    written = plot_figures(runs, directory, "compare", title="original vs replayed")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9.0, 6.0), sharex=True)
+    try:
+        for ax, key, label in zip(axes, ("du_p", "du_n"), ("u_P", "u_N")):
+            ax.plot(s["t"], s[key], lw=0.5)
+            ax.set_ylabel(f"{label} replayed - original (V)")
+            ax.grid(alpha=0.3)
+        axes[-1].set_xlabel("time (s)")
+        fig.suptitle("command difference, replayed - original")
+        fig.tight_layout()
+        path = Path(directory) / "compare_difference.png"
+        fig.savefig(path, dpi=100)
+        written.append(path)
+    finally:
+        plt.close(fig)
+    return written
+
+
+def _main_compare(args) -> int:
+    try:
+        comparison = compare_bags(*args.compare, command_topic=args.command_topic,
+                                  status_topic=args.status_topic)
+    except HosmError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    for warning in comparison.warnings:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(comparison.to_dict(), allow_nan=True))
+    else:
+        print(format_comparison(comparison))
+    if args.plot:
+        try:
+            written = _plot_comparison(comparison, args.plot)
+        except OSError as exc:
+            print(f"{PROG}: error: --plot {args.plot}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        print(f"{PROG}: {len(written)} figures in {args.plot}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.compare:
+        if args.bags or args.csv:
+            parser.error("--compare ORIGINAL REPLAYED takes no other BAG and no --csv")
+        return _main_compare(args)
+    if not args.bags:
+        parser.error("give at least one BAG, or --compare ORIGINAL REPLAYED")
+    if args.command_topic or args.status_topic:
+        parser.error("--command-topic and --status-topic go with --compare")
     show = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
     analysed: list[tuple[str, BagAnalysis]] = []
     failed = 0

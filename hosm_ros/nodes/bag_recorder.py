@@ -1,13 +1,23 @@
 # SPDX-License-Identifier: Apache-2.0
-r"""``bag_recorder``: record the hosm_ros topics into one MCAP file that rosbag2 reads.
+r"""``bag_recorder``: record the hosm_ros topics into an MCAP file or bag directory rosbag2 reads.
 
 ::
 
     bag_recorder --ros-args -p path:=bags/run1.mcap -p "settings:='{\"mode\": \"siso\"}'"
     ros2 run hosm_ros bag_recorder --ros-args -p path:=bags/run1.mcap
+    bag_recorder --ros-args -p storage:=directory -p path:=bags/run2 -p max_bag_duration:=60.0
 
 (``-p`` values are YAML: a JSON object must be quoted as a YAML string, as above, or
 given in a parameter file as ``settings: '{"mode": "siso"}'``.)
+
+Storage
+    ``storage:=file`` (default): one ``.mcap`` file, ``path``. ``storage:=directory``:
+    a rosbag2 bag directory ``path`` (created; ``metadata.yaml`` version 9 beside
+    ``<name>_0.mcap``, ``<name>_1.mcap``, ...), split into a new file when the current
+    one reaches ``max_bag_size`` bytes or spans ``max_bag_duration`` s of log time
+    (0: no limit); each file is complete on its own, and ``metadata.yaml`` is
+    rewritten at each split, so it always names the finished files
+    (:mod:`hosm_ros.bag.directory`).
 
 What it does
     Polls the graph every :data:`GRAPH_PERIOD` s for the ``topics`` (default: the
@@ -55,8 +65,18 @@ Stopping
     ``rclpy.init`` (which rclpy chains to) only note which signal came, so no
     ``KeyboardInterrupt`` can cut a callback in half. The file is then closed with
     its summary; exit status 0. An exception in a callback still closes the file
-    (``finally``) and exits non-zero. Invalid parameters: exit status 2. A SIGKILL
-    loses the open chunk only (see :mod:`hosm_ros.bag.writer`).
+    (``finally``) and exits non-zero. Invalid parameters (an unwritable or existing
+    path included): exit status 2. A SIGKILL loses the open chunk only (see
+    :mod:`hosm_ros.bag.writer`).
+
+Write failures
+    A full disk (``ENOSPC``), a file size limit (``EFBIG``) or an I/O error stops the
+    recording at the first failed write: the recorder logs
+    ``disk full / write failed: <error>; stopped recording: N messages recorded to
+    PATH`` (N: the messages of the chunks that reached the disk) with what to do, and
+    exits with status 1. Nothing more is written to the file: its closed chunks are
+    intact and ``hosm-bag recover PATH`` makes a complete file of them. In a bag
+    directory the files finished before stay complete and named in ``metadata.yaml``.
 """
 
 from __future__ import annotations
@@ -87,6 +107,8 @@ from hosm_ros.bag import (
     has_header_and_sample,
     sample_from_cdr,
 )
+from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter
+from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -100,9 +122,22 @@ DRAIN_MAX = 500  # messages a callback takes from its queue after the one it was
 BATCH_PAUSE = 0.002
 _U32 = 0xFFFFFFFF  # MCAP's sequence field is a uint32
 
+STORAGES = ("file", "directory")
+EXIT_WRITE_FAILED = 1  # exit status after a failed write (disk full, file too large)
+
 SPECS = [
-    ParamSpec("path", str, "", "", "output MCAP file (.mcap); required; must not exist yet, "
-              "its folder must exist and be writable", read_only=True),
+    ParamSpec("path", str, "", "", "output: the MCAP file (storage file, name ending .mcap) or "
+              "the bag directory (storage directory); required; must not exist yet, its "
+              "folder must exist and be writable", read_only=True),
+    ParamSpec("storage", str, "file", "", "file: one .mcap file; directory: a rosbag2 bag "
+              "directory (metadata.yaml v9 beside <name>_0.mcap, <name>_1.mcap, ...), split by "
+              "max_bag_size / max_bag_duration", choices=STORAGES, read_only=True),
+    ParamSpec("max_bag_size", int, 0, "bytes", "storage directory: start a new file when the "
+              f"current one reaches this size (0: no limit; else >= {MIN_SPLIT_SIZE})",
+              min=0, read_only=True),
+    ParamSpec("max_bag_duration", float, 0.0, "s", "storage directory: start a new file when "
+              "a message is this much log time after the current file's first (0: no limit)",
+              min=0.0, max=1e9, read_only=True),
     ParamSpec("topics", list, list(DEFAULT_TOPICS), "", "topics to record; each is subscribed "
               f"when it has a publisher (graph polled every {GRAPH_PERIOD:g} s)", read_only=True),
     ParamSpec("settings", str, "{}", "", "JSON object of run settings, stored as MCAP metadata "
@@ -112,12 +147,19 @@ SPECS = [
 ]
 
 
-def _check_path(text: str) -> Path:
+def _check_path(text: str, storage: str = "file") -> Path:
     """The output path, checked before anything is subscribed."""
     if not text.strip():
-        raise ParameterError("path", "required: the output .mcap file "
-                                     "(e.g. -p path:=bags/run.mcap)")
+        example = "bags/run.mcap" if storage == "file" else "bags/run"
+        raise ParameterError("path", f"required: the output {'.mcap file' if storage == 'file' else 'bag directory'} "
+                                     f"(e.g. -p path:={example})")
     path = Path(text).expanduser()
+    if storage == "file" and path.suffix != ".mcap":
+        raise ParameterError("path", f"{text!r}: a file recording is named *.mcap "
+                                     "(for a bag directory: -p storage:=directory)")
+    if storage == "directory" and path.suffix == ".mcap":
+        raise ParameterError("path", f"{text!r}: with storage directory the path is the bag "
+                                     "directory, not an .mcap file")
     folder = path.parent.resolve()
     if not folder.is_dir():
         raise ParameterError("path", f"folder {folder} does not exist (path = {text!r})")
@@ -127,6 +169,33 @@ def _check_path(text: str) -> Path:
         raise ParameterError("path", f"{text!r} exists; recordings are never overwritten, "
                                      "choose a new path")
     return path
+
+
+def _check_split(storage: str, max_bag_size: int, max_bag_duration: float) -> None:
+    """Splitting needs a bag directory; a size limit below two chunks is refused."""
+    if storage == "file":
+        for name, value in (("max_bag_size", max_bag_size), ("max_bag_duration", max_bag_duration)):
+            if value:
+                raise ParameterError(name, f"{value:g} needs storage:=directory (a single .mcap "
+                                           "file is never split)")
+    if 0 < max_bag_size < MIN_SPLIT_SIZE:
+        raise ParameterError("max_bag_size", f"must be 0 (no limit) or >= {MIN_SPLIT_SIZE} bytes "
+                                             f"(two chunks), got {max_bag_size}")
+
+
+def write_failure_text(exc: BagWriteError, writer) -> str:
+    """The error line for a failed write, with what was kept and what to do."""
+    cause = f"[Errno {exc.errno}] {exc.strerror}" if exc.errno else str(exc.cause)
+    head = (f"disk full / write failed: {cause}: {exc.filename!r}; stopped recording: "
+            f"{exc.messages_on_disk} messages recorded to {writer.path}")
+    if isinstance(writer, BagDirectoryWriter):
+        finished = [Path(f).name for f in writer.files if f != exc.filename]
+        kept = (f"the finished files ({', '.join(finished)}) are complete and named in "
+                "metadata.yaml; " if finished else "")
+        return (f"{head} ({kept}{Path(exc.filename).name} has no summary: "
+                f"hosm-bag recover {exc.filename} makes a complete file of its closed chunks)")
+    return (f"{head} (in its closed chunks; the file has no summary: "
+            f"hosm-bag recover {exc.filename} makes a complete file of them)")
 
 
 def _check_settings(text: str) -> dict[str, str]:
@@ -214,7 +283,9 @@ class BagRecorder(Node):
     def __init__(self):
         super().__init__(NODE_NAME)
         v = declare(self, SPECS)
-        path = _check_path(v["path"])
+        self._storage = v["storage"]
+        path = _check_path(v["path"], self._storage)
+        _check_split(self._storage, v["max_bag_size"], v["max_bag_duration"])
         self._topics = _check_topics(v["topics"])
         settings = _check_settings(v["settings"])
         self._depth = v["queue_depth"]
@@ -224,10 +295,17 @@ class BagRecorder(Node):
         # time the log time is now() at the take, so each message is taken at once.
         self.batch_pause = 0.0 if self._sim_time else BATCH_PAUSE
         try:
-            self._writer = BagWriter(path, settings=settings)
+            if self._storage == "directory":
+                self._writer = BagDirectoryWriter(path, settings=settings,
+                                                  max_bag_size=v["max_bag_size"],
+                                                  max_bag_duration=v["max_bag_duration"])
+            else:
+                self._writer = BagWriter(path, settings=settings)
         except OSError as exc:
             raise ParameterError("path", f"cannot create {str(path)!r}: {exc}") from None
         self._path = path
+        self.write_error: BagWriteError | None = None
+        self._summary_logged = False
         self._stats: dict[str, _TopicStats] = {}
         self._waiting = [t for t in self._topics]
         self._t0 = time.monotonic()
@@ -238,8 +316,15 @@ class BagRecorder(Node):
         log.info(f"parameters: {format_values(v, SPECS)}")
         for name in unknown_overrides(self, SPECS):
             log.warning(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
+        split = ""
+        if self._storage == "directory":
+            limits = [f"{v['max_bag_size']} bytes" if v["max_bag_size"] else "",
+                      f"{v['max_bag_duration']:g} s" if v["max_bag_duration"] else ""]
+            limits = " or ".join(x for x in limits if x)
+            split = (f"; bag directory, a new file every {limits}" if limits
+                     else "; bag directory, one file")
         log.info(f"recording to {path} (chunks of {CHUNK_SIZE // 1024} KiB, closed after "
-                 f"{MAX_CHUNK_AGE_S:g} s at most)")
+                 f"{MAX_CHUNK_AGE_S:g} s at most{split})")
         try:
             steady = Clock(clock_type=ClockType.STEADY_TIME)  # not sim time: /clock may pause
             self._graph_timer = self.create_timer(GRAPH_PERIOD, self._on_graph_timer, clock=steady)
@@ -388,23 +473,56 @@ class BagRecorder(Node):
         lines += [f"{t}: 0 messages, not subscribed (no publisher seen)" for t in self._waiting]
         return lines
 
+    def fail(self, exc: BagWriteError, logger=None) -> None:
+        """A write failed: log what was kept and what to do; the writer is already closed."""
+        if self.write_error is not None:
+            return
+        self.write_error = exc
+        self.stop_reason = f"write failed: {exc.strerror or exc}"
+        (logger or self.get_logger()).error(write_failure_text(exc, self._writer))
+
     def close(self, logger=None) -> None:
-        """Log the summary, write the counts and close the file (idempotent)."""
+        """Log the summary, write the counts and close the file (idempotent).
+
+        After a write failure (see :meth:`fail`) only the summary is logged: nothing more
+        is written. A failure while closing is reported the same way (:attr:`write_error`).
+        """
+        log = logger or self.get_logger()
+        if self._writer.failed is not None:
+            if self.write_error is None:
+                self.fail(self._writer.failed, log)
+            if not self._summary_logged:
+                self._summary_logged = True
+                for line in self.summary_lines():
+                    log.info(line)
+            return
         if self._writer.closed:
             return
-        log = logger or self.get_logger()
         try:
             lines = self.summary_lines()
             for line in lines:
                 log.info(line)
+            self._summary_logged = True
             record = {t: s.as_metadata() for t, s in self._stats.items()}
             record["summary"] = "\n".join(lines)
             record["stop"] = self.stop_reason
             record["duration_s"] = f"{time.monotonic() - self._t0:.3f}"
             self._writer.add_metadata(RECORDING_METADATA, record)
+        except BagWriteError as exc:
+            self.fail(exc, log)
+            return
         finally:
-            self._writer.close()
-        log.info(f"closed {self._path} ({sum(self._writer.message_counts.values())} messages)")
+            if self._writer.failed is None:
+                try:
+                    self._writer.close()
+                except BagWriteError as exc:
+                    self.fail(exc, log)
+        if self._writer.failed is not None:
+            return
+        files = ""
+        if isinstance(self._writer, BagDirectoryWriter):
+            files = f" in {len(self._writer.files)} file(s)"
+        log.info(f"closed {self._path} ({sum(self._writer.message_counts.values())} messages{files})")
 
 
 def spin_batched(executor: SingleThreadedExecutor, pause: float) -> None:
@@ -450,6 +568,12 @@ def main(args=None):
     except ParameterError as exc:
         logger.error(f"invalid parameter {exc}")
         status = 2
+    except BagWriteError as exc:  # from a callback or a timer: the disk is full
+        if node is not None:
+            node.fail(exc, logger)
+        else:  # while subscribing to the first topics
+            logger.error(f"disk full / write failed: {exc}")
+            status = EXIT_WRITE_FAILED
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a signal: the normal end of a recording
     except BaseException:
@@ -458,7 +582,7 @@ def main(args=None):
         raise  # after the finally clause has closed the file
     finally:
         if node is not None:
-            if _received:
+            if _received and node.write_error is None:
                 node.stop_reason = _received[0]
             try:
                 # First: with the node gone its logger no longer tries /rosout, whose
@@ -466,6 +590,8 @@ def main(args=None):
                 node.destroy_node()
             finally:
                 node.close(logger)
+            if node.write_error is not None:
+                status = EXIT_WRITE_FAILED
         rclpy.try_shutdown()
     return status
 
