@@ -210,8 +210,13 @@ def declare(node: Node, specs: Iterable[ParamSpec]) -> dict[str, Any]:
             elif spec.type is list and isinstance(value, (list, tuple)) and len(value) == 0:
                 overrides[spec.name] = Parameter(spec.name, Parameter.Type.STRING_ARRAY, [])
             _check(spec, value)  # our message, before rclpy's less specific one
+        default = spec.default
+        if spec.type is list and not default and given is not None:
+            # rclpy types a parameter by its default and takes [] for a byte array,
+            # which would refuse a string-list override: declare the type instead.
+            default = Parameter.Type.STRING_ARRAY
         try:
-            param = node.declare_parameter(spec.name, spec.default, spec.descriptor())
+            param = node.declare_parameter(spec.name, default, spec.descriptor())
         except InvalidParameterTypeException as exc:
             raise ParameterError(spec.name, f"must be {spec.allowed()} ({exc})") from None
         except InvalidParameterValueException as exc:

@@ -81,11 +81,9 @@ from pathlib import Path
 
 import rclpy
 import yaml
-from rcl_interfaces.msg import ParameterType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
@@ -273,17 +271,6 @@ def _check_bag(text: str) -> Path:
 
 class BagPlayer(Node):
     """Publishes a bag's messages at their recorded times (no executor needed)."""
-
-    def declare_parameter(self, name, value=None, descriptor=None, ignore_override=False):
-        """rclpy types a parameter by its default, and ``[]`` is a byte array to it, so a
-        string-array override of ``topics`` or ``remap`` (default ``[]``) would be refused:
-        with such an override, declare the type instead of the empty default."""
-        override = getattr(self, "_parameter_overrides", {}).get(name)
-        if (isinstance(value, list) and not value and descriptor is not None
-                and descriptor.type == ParameterType.PARAMETER_STRING_ARRAY
-                and override is not None and override.type_ == Parameter.Type.STRING_ARRAY):
-            value = Parameter.Type.STRING_ARRAY
-        return super().declare_parameter(name, value, descriptor, ignore_override)
 
     def __init__(self):
         super().__init__(NODE_NAME)
