@@ -51,6 +51,8 @@ setup(
             'hosm-analyze = hosm_ros.cli.analyze:main',
             'hosm-bag = hosm_ros.cli.bag:main',
             'bag_player = hosm_ros.nodes.bag_player:main',
+            'hardware_driver = hosm_ros.nodes.hardware_driver:main',
+            'fake_daq = hosm_ros.drivers.fake_daq:main',
         ],
     },
 )

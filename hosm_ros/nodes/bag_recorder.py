@@ -577,9 +577,12 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a signal: the normal end of a recording
     except BaseException:
-        if node is not None:
-            node.stop_reason = "exception"
-        raise  # after the finally clause has closed the file
+        # A signal that shuts the context down during a wait can surface as an
+        # RCLError from spin_once: still the normal end of a recording.
+        if not (_received and not rclpy.ok()):
+            if node is not None:
+                node.stop_reason = "exception"
+            raise  # after the finally clause has closed the file
     finally:
         if node is not None:
             if _received and node.write_error is None:

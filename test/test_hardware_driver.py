@@ -1,0 +1,698 @@
+"""``hardware_driver`` and ``fake_daq``: calibration, wire format, closed loop, watchdog.
+
+(a) ROS-free: calibration round trips and validation, the UDP datagrams and sockets.
+(b) The unchanged controller closes the loop through hardware_driver + fake_daq and
+    tracks like plant_simulator with the same plant settings (real time, a shortened
+    Figure 2 task with both moves, both graphs recorded by bag_recorder).
+(c) The driver's watchdog: commands stop, the board gets the safe command within the
+    stated bound; invalid, early and superseded commands are counted, never written.
+
+Every ROS process runs with the environment of conftest.py (LOCALHOST discovery, this
+run's domain); UDP stays on 127.0.0.1, on ports the kernel reports free.
+"""
+
+import copy
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hosm_ros.core.errors import ParameterError
+from hosm_ros.core.plant import PlantParams
+from hosm_ros.drivers.backend import BACKENDS, DaqBackend, UdpBackend, create_backend
+from hosm_ros.drivers.calibration import (
+    DacChannel,
+    SensorChannel,
+    calibration_from_dict,
+    load_calibration,
+)
+from hosm_ros.drivers.udp import (
+    COMMAND_SIZE,
+    FLAG_SAFE,
+    SAMPLE_SIZE,
+    DaqSocket,
+    DriverSocket,
+    RawCommand,
+    RawSample,
+    WireError,
+    pack_command,
+    pack_sample,
+    unpack_command,
+    unpack_sample,
+)
+from hosm_ros.paths import config_file
+
+BIN = Path(sys.prefix) / 'bin'
+PY = sys.executable
+DEFAULT = config_file('calibration_default.yaml')
+START_TIMEOUT = 30.0  # s, a node's start-up on a busy 2-core machine
+STOP_TIMEOUT = 20.0  # s, SIGINT to exit
+COMMAND_TIMEOUT = 0.005  # s, the driver's default watchdog timeout
+# The safe-state bound of docs/hardware-contract.md: command_timeout plus the sample
+# thread's wake-up, at most one period on an idle machine; the test allows 10 ms of
+# wake-up for a shared one (2 cores, other test runs, CPU steal).
+SAFE_BOUND = COMMAND_TIMEOUT + 0.010
+
+
+def default_dict():
+    with open(DEFAULT, encoding='utf-8') as f:
+        return yaml.safe_load(f)
+
+
+def free_udp_ports(n):
+    """``n`` UDP ports on 127.0.0.1 that the kernel reports free."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(('127.0.0.1', 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+# --- (a) calibration -----------------------------------------------------------------
+
+def test_driver_modules_are_ros_free():
+    """calibration, udp, backend and fake_daq load without rclpy or message packages."""
+    code = ('import sys, hosm_ros.drivers.calibration, hosm_ros.drivers.udp, hosm_ros.drivers.backend, '
+            'hosm_ros.drivers.fake_daq; '
+            'bad = sorted(m for m in sys.modules if m.split(".")[0] in ("rclpy", "hosm_ros_msgs")); '
+            'print(bad); sys.exit(1 if bad else 0)')
+    result = subprocess.run([PY, '-c', code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_default_calibration_matches_the_simulators_sensors():
+    cal = load_calibration(DEFAULT)
+    p = PlantParams()
+    assert cal.position.quantum * cal.position.gain == pytest.approx(p.position_resolution, rel=1e-12)
+    assert cal.pressure_p.quantum * cal.pressure_p.gain == pytest.approx(p.pressure_resolution, rel=1e-12)
+    assert cal.pressure_n.quantum * cal.pressure_n.gain == pytest.approx(p.pressure_resolution, rel=1e-12)
+    assert cal.position.si_range == pytest.approx((-p.stroke / 2, p.stroke / 2))
+    lo, hi = cal.pressure_p.si_range
+    assert lo <= p.p_exhaust and hi >= p.p_supply  # 1-7 bar absolute inside the range
+    assert cal.velocity.quantum * abs(cal.velocity.gain) < p.velocity_noise / 10
+    assert cal.safe_counts == (0, 0)
+    assert cal.counts_to_command(*cal.command_to_counts(10.0, -10.0)) == pytest.approx((10.0, -10.0), abs=4e-4)
+
+
+def test_adc_quantization_is_the_simulators():
+    """Volts through the ADC and back: the plant's round(x / resolution) * resolution."""
+    cal = load_calibration(DEFAULT)
+    p = PlantParams()
+    rng = np.random.default_rng(1)
+    for y in rng.uniform(-0.2499, 0.2499, 500):
+        got = cal.position.to_si(cal.position.quantize(cal.position.to_volts(y)))
+        assert got == pytest.approx(round(y / p.position_resolution) * p.position_resolution, abs=1e-12)
+    for pr in rng.uniform(1e5, 7e5, 500):
+        got = cal.pressure_p.to_si(cal.pressure_p.quantize(cal.pressure_p.to_volts(pr)))
+        assert got == pytest.approx(round(pr / p.pressure_resolution) * p.pressure_resolution, abs=1e-6)
+
+
+channels = st.builds(
+    lambda gain, offset, v_min, span, bits: SensorChannel('position', gain, offset, v_min, v_min + span, bits),
+    gain=st.one_of(st.floats(1e-6, 1e6), st.floats(-1e6, -1e-6)),
+    offset=st.floats(-1e6, 1e6),
+    v_min=st.floats(-10.0, 5.0),
+    span=st.floats(0.1, 20.0),
+    bits=st.integers(0, 24),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(channel=channels, fraction=st.floats(0.0, 1.0))
+def test_sensor_round_trip_volts_si_volts(channel, fraction):
+    volts = channel.v_min + fraction * (channel.v_max - channel.v_min)
+    value = channel.to_si(volts)
+    assert math.isfinite(value)
+    tolerance = 1e-9 * (1 + abs(channel.offset / channel.gain))  # V, the offset's rounding
+    assert channel.to_volts(value) == pytest.approx(volts, rel=1e-9, abs=tolerance)
+    q = channel.quantize(volts)
+    assert channel.v_min <= q <= channel.v_max
+    if channel.adc_bits:
+        assert abs(q - volts) <= channel.quantum * (1 + 1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(bits=st.integers(2, 24), full_scale=st.floats(0.5, 20.0), offset_binary=st.booleans(),
+       fraction=st.floats(-1.0, 1.0))
+def test_command_round_trip_volts_counts_volts(bits, full_scale, offset_binary, fraction):
+    dac = DacChannel('u_p', bits, full_scale, 2 ** (bits - 1) if offset_binary else 0)
+    volts = fraction * full_scale
+    counts = dac.to_counts(volts)
+    assert dac.count_min <= counts <= dac.count_max
+    back = dac.to_volts(counts)
+    if counts < dac.count_max:  # the top count is one LSB short of +full scale
+        assert abs(back - volts) <= dac.volts_per_count / 2 * (1 + 1e-9)
+    assert dac.to_counts(back) == counts
+    assert dac.to_counts(0.0) == dac.zero
+
+
+def test_dac_clamps_and_refuses_nan():
+    dac = DacChannel('u_n')
+    assert dac.to_counts(25.0) == 32767 and dac.to_counts(-25.0) == -32768
+    assert dac.to_volts(10**9) == pytest.approx(10.0 - dac.volts_per_count)
+    with pytest.raises(ValueError, match='u_n'):
+        dac.to_counts(math.nan)
+
+
+def test_out_of_range_readings_are_nan():
+    cal = load_calibration(DEFAULT)
+    position, velocity, pressure_p, pressure_n = cal.to_si((10.5, 0.0, math.nan, 4.0))
+    assert math.isnan(position) and math.isnan(pressure_p)
+    assert velocity == 0.0 and pressure_n == pytest.approx(4e5)
+    assert cal.to_si((0.0, 0.0, 0.0, 0.0))[0] == pytest.approx(-0.25)  # the range is inclusive
+
+
+def _set(path, value):
+    def edit(d):
+        node = d
+        *parents, leaf = path.split('.')
+        for key in parents:
+            node = node[key]
+        if value is KeyError:
+            del node[leaf]
+        else:
+            node[leaf] = value
+        return d
+    return edit
+
+
+@pytest.mark.parametrize('edit, field', [
+    (_set('sensors.position.gain', 0.0), 'sensors.position.gain'),
+    (_set('sensors.velocity.gain', 'fast'), 'sensors.velocity.gain'),
+    (_set('sensors.pressure_p.v_max', -1.0), 'sensors.pressure_p.v_max'),
+    (_set('sensors.pressure_n.offset', float('nan')), 'sensors.pressure_n.offset'),
+    (_set('sensors.position.adc_bits', 40), 'sensors.position.adc_bits'),
+    (_set('sensors.position.adc_bits', 12.5), 'sensors.position.adc_bits'),
+    (_set('sensors.velocity.v_min', KeyError), 'sensors.velocity.v_min'),
+    (_set('sensors.position.gian', 1.0), 'sensors.position.gian'),
+    (_set('sensors.pressure_n', KeyError), 'sensors.pressure_n'),
+    (_set('valves.u_p.bits', 1), 'valves.u_p.bits'),
+    (_set('valves.u_n.full_scale', -10.0), 'valves.u_n.full_scale'),
+    (_set('valves.u_n.zero', 2**31), 'valves.u_n.zero'),
+    (_set('valves.u_q', {}), 'valves.u_q'),
+    (_set('description', 3), 'description'),
+])
+def test_validation_names_the_field(edit, field):
+    data = edit(copy.deepcopy(default_dict()))
+    with pytest.raises(ParameterError) as info:
+        calibration_from_dict(data)
+    assert info.value.name == field
+    assert str(info.value).startswith(f'{field}: ')
+
+
+def test_yaml_1_1_exponents_are_numbers(tmp_path):
+    text = DEFAULT.read_text().replace('gain: 1.0e+5', 'gain: 1e5')
+    assert 'gain: 1e5' in text
+    path = tmp_path / 'c.yaml'
+    path.write_text(text)
+    assert load_calibration(path).pressure_p.gain == 1e5
+
+
+def test_unreadable_files_name_calibration(tmp_path):
+    with pytest.raises(ParameterError, match=r'^calibration: cannot read'):
+        load_calibration(tmp_path / 'missing.yaml')
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('sensors: [\n')
+    with pytest.raises(ParameterError, match=r'^calibration: .* not valid YAML'):
+        load_calibration(bad)
+    empty = tmp_path / 'empty.yaml'
+    empty.write_text('')
+    with pytest.raises(ParameterError, match=r'^: must be a mapping'):
+        load_calibration(empty)
+
+
+# --- (a) wire format and sockets ---------------------------------------------------------
+
+@settings(max_examples=200, deadline=None)
+@given(seq=st.integers(0, 2**64 - 1), t_ns=st.integers(-2**63, 2**63 - 1),
+       volts=st.tuples(*[st.floats(allow_nan=False)] * 4), flags=st.integers(0, 0xFFFF))
+def test_sample_datagram_round_trip(seq, t_ns, volts, flags):
+    sample = RawSample(seq, t_ns, volts, flags)
+    data = pack_sample(sample)
+    assert len(data) == SAMPLE_SIZE == 56
+    assert unpack_sample(data) == sample
+
+
+@settings(max_examples=200, deadline=None)
+@given(seq=st.integers(0, 2**64 - 1), counts=st.tuples(*[st.integers(-2**31, 2**31 - 1)] * 2),
+       flags=st.integers(0, 0xFFFF))
+def test_command_datagram_round_trip(seq, counts, flags):
+    command = RawCommand(seq, counts, flags)
+    data = pack_command(command)
+    assert len(data) == COMMAND_SIZE == 24
+    assert unpack_command(data) == command
+    assert unpack_command(data).safe == bool(flags & FLAG_SAFE)
+
+
+def test_other_datagrams_are_refused():
+    sample = pack_sample(RawSample(1, 2, (0.0, 0.0, 0.0, 0.0)))
+    command = pack_command(RawCommand(1, (0, 0)))
+    for data, unpack in ((sample[:-1], unpack_sample), (command, unpack_sample),
+                         (b'XXXX' + sample[4:], unpack_sample), (sample[:4] + b'\x02\x00' + sample[6:], unpack_sample),
+                         (sample, unpack_command), (command + b'\x00', unpack_command)):
+        with pytest.raises(WireError):
+            unpack(data)
+
+
+def test_sockets_exchange_samples_and_commands_on_loopback():
+    daq_port, driver_port, stranger_port = free_udp_ports(3)
+    with DaqSocket('127.0.0.1', driver_port, daq_port) as daq, \
+            DriverSocket('127.0.0.1', daq_port, driver_port) as driver:
+        assert driver.local_address == '127.0.0.1' and driver.read() is None  # non-blocking
+        before = time.time_ns()
+        daq.write(RawSample(7, 123, (1.0, -2.0, 3.0, 4.5)))
+        assert driver.wait(1.0)
+        got = driver.read()
+        assert (got.seq, got.t_ns, got.volts) == (7, 123, (1.0, -2.0, 3.0, 4.5))
+        assert before <= got.received_ns <= time.time_ns()
+        driver.write(RawCommand(7, (-5, 6), FLAG_SAFE))
+        assert daq.wait(1.0)
+        command = daq.read()
+        assert (command.seq, command.counts, command.safe) == (7, (-5, 6), True)
+        # A datagram from another port is not the DAQ's: dropped and counted.
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+            stranger.bind(('127.0.0.1', stranger_port))
+            stranger.sendto(pack_sample(RawSample(8, 0, (0.0,) * 4)), ('127.0.0.1', driver_port))
+            daq.sock.sendto(b'garbage', ('127.0.0.1', driver_port))
+            time.sleep(0.05)
+        assert driver.read() is None
+        assert (driver.foreign, driver.invalid) == (1, 1)
+
+
+def test_backend_is_chosen_by_name():
+    daq_port, local_port = free_udp_ports(2)
+    assert set(BACKENDS) == {'udp'}
+    backend = create_backend('udp', daq_address='127.0.0.1', daq_port=daq_port, local_port=local_port)
+    assert isinstance(backend, UdpBackend) and isinstance(backend, DaqBackend)
+    with backend:
+        t0 = time.monotonic()
+        assert backend.read(0.02) is None
+        assert 0.015 < time.monotonic() - t0 < 1.0
+    with pytest.raises(ParameterError, match=r"^backend: must be one of 'udp'"):
+        create_backend('comedi', daq_address='127.0.0.1', daq_port=1, local_port=2)
+    with pytest.raises(ParameterError, match=r'^daq_address: '):
+        create_backend('udp', daq_address='localhost', daq_port=1, local_port=2)
+
+
+# --- processes ---------------------------------------------------------------------------
+
+class Proc:
+    """A process in its own session, output to a log file; stopped with SIGINT."""
+
+    def __init__(self, name, args, tmp_path, env, stdout=None):
+        self.name = name
+        self.log_path = tmp_path / f'{name}.log'
+        self._log = open(self.log_path, 'wb')
+        self.stdout_path = tmp_path / f'{name}.out' if stdout else None
+        self._out = open(self.stdout_path, 'wb') if stdout else None
+        self.proc = subprocess.Popen(args, env=env, stdout=self._out or self._log,
+                                     stderr=self._log if self._out else subprocess.STDOUT,
+                                     start_new_session=True)
+        self._signalled = False
+
+    @property
+    def log(self):
+        return self.log_path.read_text(errors='replace')
+
+    @property
+    def out(self):
+        return self.stdout_path.read_text(errors='replace')
+
+    def wait_for(self, pattern, timeout=START_TIMEOUT):
+        deadline = time.monotonic() + timeout
+        while not re.search(pattern, self.log):
+            assert self.proc.poll() is None, f'{self.name} exited ({self.proc.returncode}):\n{self.log}'
+            assert time.monotonic() < deadline, f'{self.name}: no {pattern!r} after {timeout} s:\n{self.log}'
+            time.sleep(0.05)
+
+    def wait(self, timeout):
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def send(self, sig=signal.SIGINT):
+        """Send ``sig`` once (a second SIGINT could cut a clean shutdown short)."""
+        if self.proc.poll() is None and not self._signalled:
+            self._signalled = True
+            self.proc.send_signal(sig)
+
+    def stop(self, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
+        self.send(sig)
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            return None
+        finally:
+            self._log.close()
+            if self._out:
+                self._out.close()
+
+
+def stop_all(procs):
+    """SIGINT to every process still running, then wait; return the exit statuses."""
+    for p in procs:
+        p.send(signal.SIGINT)
+    return {p.name: p.stop() for p in procs}
+
+
+def driver_args(daq_port, local_port, *extra):
+    return [PY, '-m', 'hosm_ros.nodes.hardware_driver', '--ros-args', '-p', f'daq_port:={daq_port}',
+            '-p', f'local_port:={local_port}', *extra]
+
+
+def fake_daq_args(daq_port, local_port, *extra):
+    return [PY, '-m', 'hosm_ros.drivers.fake_daq', '--port', str(daq_port), '--driver-port', str(local_port),
+            '--json', *extra]
+
+
+def driver_summary(log):
+    line = re.search(r'\[hardware_driver\]: summary: (.*)', log)
+    assert line, log
+    text = line.group(1)
+    numbers = {
+        'samples': r'(\d+) samples published', 'board_gaps': r'board gaps (\d+)', 'overruns': r'overruns (\d+)',
+        'applied': r'commands applied (\d+)', 'late': r'\(late (\d+)\)', 'ignored': r'ignored (\d+)',
+        'ahead': r'ahead (\d+)', 'rejected': r'rejected (\d+)',
+        'timeouts': r'watchdog timeouts (\d+)', 'safe_writes': r'safe writes (\d+)',
+    }
+    out = {k: int(re.search(p, text).group(1)) for k, p in numbers.items()}
+    silence = re.search(r'silence before each: min ([\d.]+) / max ([\d.]+) / last ([\d.]+) ms', text)
+    out['silence_ms'] = dict(zip(('min', 'max', 'last'), map(float, silence.groups()))) if silence else None
+    out['text'] = text
+    return out
+
+
+# --- (b) the closed loop through the driver vs the simulator ---------------------------------
+
+# A shortened Figure 2 task: both moves (0.924 s each, 0.59 m/s, 2.2 m/s^2), 0.5 s rests.
+# The reference publishes the initial rest until the first state sample arrives and
+# starts the task start_delay later; the plant starts at the same instant (the
+# simulator's sample 0, fake_daq's first command), so 1 s + 0.5 s of rest precede the
+# first move in both runs.
+REFERENCE_ARGS = ['-p', 'rest_initial:=0.5', '-p', 'rest_middle:=0.5', '-p', 'rest_final:=0.5',
+                  '-p', 'start_delay:=1.0']
+PLANT_DURATION = 4.5  # s of plant time: the task ends 4.35 s after the reference starts
+# SCHED_FIFO priority of the loop's processes (simulator or driver and fake_daq, and the
+# controller), hosm-bringup's default for real time; 0 (HOSM_TEST_RT_PRIORITY=0) runs them
+# with normal scheduling. Without root the nodes log it and run normally.
+RT_PRIORITY = int(os.environ.get('HOSM_TEST_RT_PRIORITY', '40'))
+RT_NODE = ['-p', f'realtime_priority:={RT_PRIORITY}']
+RECORDER_READY = [r'/actuator/command: recording', r'/controller/status: recording', r'/reference: recording']
+
+
+def _tracking(bag):
+    from hosm_ros.bag.reader import signals_from_bag
+    s = signals_from_bag(bag)
+    has_ref = np.isfinite(s['position_ref'])
+    err = np.abs(s['position'] - s['position_ref'])[has_ref]
+    v = s['velocity_ref'][has_ref]
+    span = int(s['sample'][-1] - s['sample'][0] + 1)
+    return {
+        'max_error_m': float(np.max(err)),
+        'samples': int(has_ref.sum()),
+        'closed_fraction': len(s['sample']) / span,  # periods with a state and its command
+        'moves': (bool(np.any(v > 0.5)), bool(np.any(v < -0.5))),
+        'ends_at_rest': bool(v[-1] == 0.0 and abs(s['position_ref'][has_ref][-1] + 0.125) < 1e-9),
+        'missing_commands': s['missing_commands'],
+    }
+
+
+def _simulator_run(tmp, env):
+    bag = tmp / 'sim.mcap'
+    procs = []
+    try:
+        procs.append(recorder := Proc('sim_recorder', [str(BIN / 'bag_recorder'), '--ros-args', '-p',
+                                                       f'path:={bag}'], tmp, env))
+        procs.append(controller := Proc('sim_controller', [str(BIN / 'controller'), '--ros-args', *RT_NODE],
+                                        tmp, env))
+        procs.append(Proc('sim_reference', [str(BIN / 'reference'), '--ros-args', *REFERENCE_ARGS], tmp, env))
+        controller.wait_for(r'gain table')
+        for pattern in RECORDER_READY:
+            recorder.wait_for(pattern)
+        procs.append(sim := Proc('plant_simulator', [
+            str(BIN / 'plant_simulator'), '--ros-args', '-p', f'duration:={PLANT_DURATION}',
+            '-p', 'wait_for_subscribers:=2', '-p', 'graph_timeout:=60.0', *RT_NODE], tmp, env))
+        rc = sim.wait(START_TIMEOUT + PLANT_DURATION * 5)
+        assert rc == 0, sim.log
+        time.sleep(0.3)  # the last answers reach the recorder
+    finally:
+        stop_all(procs)
+    # The recorder's exit status is its own test's business (test_bag_recorder.py); here
+    # the bag must be complete (signals_from_bag refuses a file without summary).
+    return {'bag': bag, 'tracking': _tracking(bag), 'log': sim.log}
+
+
+def _driver_run(tmp, env):
+    bag = tmp / 'driver.mcap'
+    daq_port, local_port = free_udp_ports(2)
+    procs = []
+    try:
+        procs.append(recorder := Proc('drv_recorder', [str(BIN / 'bag_recorder'), '--ros-args', '-p',
+                                                       f'path:={bag}'], tmp, env))
+        procs.append(controller := Proc('drv_controller', [str(BIN / 'controller'), '--ros-args', *RT_NODE],
+                                        tmp, env))
+        procs.append(driver := Proc('hardware_driver', driver_args(daq_port, local_port, *RT_NODE), tmp, env))
+        procs.append(reference := Proc('drv_reference', [str(BIN / 'reference'), '--ros-args', *REFERENCE_ARGS],
+                                       tmp, env))
+        controller.wait_for(r'gain table')
+        driver.wait_for(r'board open')
+        reference.wait_for(r'task of')
+        for pattern in RECORDER_READY + [r'/actuator/state: recording']:  # every publisher is up
+            recorder.wait_for(pattern)
+        procs.append(daq := Proc('fake_daq', fake_daq_args(daq_port, local_port, '--duration', str(PLANT_DURATION),
+                                                           '--realtime-priority', str(RT_PRIORITY)),
+                                 tmp, env, stdout=True))
+        rc = daq.wait(START_TIMEOUT + PLANT_DURATION * 5)
+        assert rc == 0, daq.log
+        time.sleep(0.3)
+    finally:
+        codes = stop_all(procs)
+    assert codes['hardware_driver'] == 0, driver.log
+    return {'bag': bag, 'tracking': _tracking(bag), 'daq': json.loads(daq.out.strip().splitlines()[-1]),
+            'driver': driver_summary(driver.log), 'log': driver.log}
+
+
+@pytest.fixture(scope='module')
+def loop_runs(tmp_path_factory):
+    env = dict(os.environ)
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    sim = _simulator_run(tmp_path_factory.mktemp('sim'), env)
+    drv = _driver_run(tmp_path_factory.mktemp('drv'), env)
+    print(f"\nsimulator: {sim['tracking']}\ndriver: {drv['tracking']}\ndriver {drv['driver']['text']}\n"
+          f"fake_daq: {drv['daq']}")
+    return sim, drv
+
+
+# Below this share of periods closed (a state and its command) by the simulator's own
+# loop, or of samples sent by fake_daq, the machine did not hold 1 kHz (other jobs, CPU
+# steal on a shared 2-core host): the comparison says nothing about the driver then.
+HELD_REAL_TIME = 0.8
+MAX_ERROR = 5e-3  # m, what the real-time loop must hold (the paper's bench: 1.38 mm)
+
+
+def _require_real_time(sim, drv, yardstick=True):
+    """Skip unless the machine held 1 kHz and the simulator's own loop held the task.
+
+    The simulator run is the yardstick: where it loses the loop (a controller starved
+    of CPU loses the sliding surface and saturates), the driver run cannot be compared
+    with it. A driver run that is worse than a sound simulator run fails.
+    """
+    closed = sim['tracking']['closed_fraction']
+    daq = drv['daq']
+    sent = daq['samples'] / max(daq['samples'] + daq['skipped'], 1)
+    if closed < HELD_REAL_TIME or sent < HELD_REAL_TIME:
+        pytest.skip(f'the machine did not hold 1 kHz: the simulator loop closed {100 * closed:.0f} % of its '
+                    f'periods, fake_daq sent {100 * sent:.0f} % of its samples (both need '
+                    f'{100 * HELD_REAL_TIME:.0f} %)')
+    if yardstick and not sim['tracking']['max_error_m'] < MAX_ERROR:
+        pytest.skip(f"the simulator's own real-time loop lost the task (max error "
+                    f"{sim['tracking']['max_error_m'] * 1e3:.1f} mm with {100 * closed:.0f} % of its periods "
+                    f"closed): no yardstick for the driver run")
+
+
+def test_both_runs_cover_the_task(loop_runs):
+    for run in loop_runs:
+        t = run['tracking']
+        assert t['moves'] == (True, True), t
+        assert t['ends_at_rest'], t
+
+
+def test_driver_loop_tracks_like_the_simulator(loop_runs):
+    _require_real_time(*loop_runs)
+    sim, drv = (run['tracking']['max_error_m'] for run in loop_runs)
+    assert sim < MAX_ERROR and drv < MAX_ERROR, (sim, drv)
+    assert drv < 2 * sim + 0.2e-3, (sim, drv)
+
+
+def test_driver_run_counts(loop_runs):
+    _require_real_time(*loop_runs, yardstick=False)
+    _, drv = loop_runs
+    d, daq = drv['driver'], drv['daq']
+    assert daq['plant_started_at'] is not None
+    # Every sample the board sent was published, or dropped by the driver as an overrun.
+    assert daq['samples'] - 5 <= d['samples'] + d['overruns'] <= daq['samples'], (d['text'], daq)
+    assert d['board_gaps'] <= daq['skipped'], (d['text'], daq)
+    assert d['rejected'] == d['ahead'] == 0, d['text']
+    assert d['applied'] > HELD_REAL_TIME * d['samples'], d['text']  # the controller answered
+    assert daq['missing'] < (1 - HELD_REAL_TIME) * daq['samples'], daq
+    assert daq['invalid_datagrams'] == daq['duplicates'] == daq['ahead'] == 0, daq
+
+
+# --- (c) the watchdog ------------------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def node():
+    """A node of this process on its own context, and an executor spinning it."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    n = rclpy.create_node('test_hardware_driver', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(n)
+    yield n, executor
+    executor.shutdown()
+    n.destroy_node()
+    rclpy.shutdown(context=context)
+
+
+def test_watchdog_writes_the_safe_command_when_commands_stop(node, tmp_path):
+    """A stand-in controller answers 500 states with 1 V, plus bad commands, then falls silent."""
+    from hosm_ros_msgs.msg import ActuatorState, ValveCommand
+    from hosm_ros import qos
+
+    node, executor = node
+    env = dict(os.environ)
+    daq_port, local_port = free_udp_ports(2)
+    answered = []
+    pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
+
+    def command(state, u_p, u_n, sample=None):
+        msg = ValveCommand(sample=state.sample if sample is None else sample, u_p=u_p, u_n=u_n)
+        msg.header.stamp = state.header.stamp
+        pub.publish(msg)
+
+    bad = {100: (math.nan, 0.0, None), 200: (10.5, 0.0, None), 300: (0.0, -11.0, None),
+           400: (2.0, 2.0, 'ahead'), 450: (2.0, 2.0, 'older')}
+    ahead = 10**9  # a sample number the driver will not publish during the test
+
+    def on_state(state):
+        if len(answered) >= 500:
+            return  # silent from here on
+        if len(answered) in bad:
+            u_p, u_n, kind = bad[len(answered)]
+            if kind == 'ahead':
+                command(state, u_p, u_n, sample=state.sample + ahead)
+            elif kind == 'older':
+                command(state, 1.0, -1.0)
+                command(state, u_p, u_n, sample=state.sample - 1)  # older than the one just applied
+                answered.append(state.sample)
+                return
+            else:
+                command(state, u_p, u_n)
+        command(state, 1.0, -1.0)
+        answered.append(state.sample)
+
+    sub = node.create_subscription(ActuatorState, '/actuator/state', on_state, qos.STATE_LATEST)
+    procs = []
+    try:
+        procs.append(driver := Proc('hardware_driver', driver_args(daq_port, local_port, *RT_NODE), tmp_path, env))
+        driver.wait_for(r'board open')
+        deadline = time.monotonic() + START_TIMEOUT
+        while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
+            assert time.monotonic() < deadline, driver.log
+            executor.spin_once(timeout_sec=0.05)
+        procs.append(daq := Proc('fake_daq', fake_daq_args(daq_port, local_port, '--realtime-priority',
+                                                           str(RT_PRIORITY)), tmp_path, env, stdout=True))
+        deadline = time.monotonic() + START_TIMEOUT
+        while len(answered) < 500:
+            assert time.monotonic() < deadline, driver.log + daq.log
+            executor.spin_once(timeout_sec=0.01)
+        end = time.monotonic() + 0.5  # silence: the watchdog fires; states still flow
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+        driver.wait_for(r'safe command written', timeout=5.0)
+        codes = {'fake_daq': daq.stop()}
+        codes['hardware_driver'] = driver.stop()
+    finally:
+        stop_all(procs)
+        node.destroy_subscription(sub)
+        node.destroy_publisher(pub)
+    assert codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
+    d = driver_summary(driver.log)
+    summary = json.loads(daq.out.strip().splitlines()[-1])
+    print(f'\ndriver {d["text"]}\nfake_daq: {summary}')
+    # The bad commands: counted, never written. (Under load the test's own answers may
+    # come more than command_timeout apart, and the watchdog trips before the end; the
+    # last trip is the silence this test made.)
+    assert d['rejected'] == 3 and d['ahead'] == 1 and d['ignored'] == 1, d['text']
+    assert d['timeouts'] >= 1, d['text']
+    # Safe writes: one at start, one with every sample while safe (before the first 1 V
+    # command and after each trip), one at exit.
+    assert d['safe_writes'] >= d['timeouts'] + 2 and summary['safe_commands'] >= d['timeouts'] + 1, (d, summary)
+    assert summary['duplicates'] == 0 and summary['ahead'] == 0, summary
+    silence = d['silence_ms']
+    assert silence['min'] >= COMMAND_TIMEOUT * 1e3, d['text']  # never early
+    assert summary['safe_transitions'] == d['timeouts'], (d['text'], summary)
+    # The bound, from both ends: the driver's silence at its last trip, and how long the
+    # board held the last 1 V command before the safe one came (the lower end of the
+    # latter is blurred by the transport, the upper one is the bound).
+    sent = summary['samples'] / max(summary['samples'] + summary['skipped'], 1)
+    if sent < HELD_REAL_TIME:
+        pytest.skip(f'the machine did not hold 1 kHz (fake_daq sent {100 * sent:.0f} % of its samples): '
+                    f'safe command after {silence["last"]:.2f} ms (driver), {summary["safe_after_ms"][-1]:.2f} ms '
+                    f'(board); bound not checked')
+    assert silence['last'] <= SAFE_BOUND * 1e3, d['text']
+    assert 0 < summary['safe_after_ms'][-1] <= SAFE_BOUND * 1e3, summary
+
+
+# --- start-up errors ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize('args, pattern', [
+    (['-p', 'command_timeout:=0.0005'], r'invalid parameter command_timeout: must exceed sampling_period'),
+    (['-p', 'backend:=comedi'], r'invalid parameter backend: '),
+    (['-p', 'daq_address:=bench.local'], r'invalid parameter daq_address: must be an IPv4 address'),
+    (['-p', 'calibration_file:=BAD'], r'invalid parameter calibration_file: .*bad\.yaml: sensors\.position\.v_max: '
+                                      r'must be above v_min'),
+    (['-p', 'calibration_file:=/nonexistent/c.yaml'],
+     r'invalid parameter calibration_file: .*calibration: cannot read'),
+])
+def test_driver_bad_parameter_exits_2_naming_it(tmp_path, args, pattern):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(yaml.safe_dump(_set('sensors.position.v_max', -1.0)(default_dict())))
+    args = [a.replace('BAD', str(bad)) for a in args]
+    daq_port, local_port = free_udp_ports(2)
+    result = subprocess.run(driver_args(daq_port, local_port, *args), env=dict(os.environ), capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert re.search(pattern, result.stderr), result.stderr
+
+
+@pytest.mark.parametrize('args, pattern', [
+    (['--mass', '-3'], r'invalid parameter --mass: '),
+    (['--period', '0'], r'invalid parameter --period: '),
+    (['--calibration', '/nonexistent/c.yaml'], r'invalid parameter --calibration: calibration: cannot read'),
+])
+def test_fake_daq_bad_option_exits_2_naming_it(args, pattern):
+    daq_port, local_port = free_udp_ports(2)
+    result = subprocess.run(fake_daq_args(daq_port, local_port, *args), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert re.search(pattern, result.stderr), result.stderr
