@@ -38,9 +38,18 @@ def _reliable(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATI
     )
 
 
-# /actuator/state, publisher (simulator or driver) and recorders: keep last 10,
-# the depth that lost 0 samples at 1 kHz where depth 1 lost 0.2-0.6 %.
-STATE = _reliable(10)
+# Depth of the per-sample topics (state, command, status, truth): how many
+# samples a reliable publisher keeps for a subscriber that has not acknowledged
+# them yet. The notes measured 0 lost at 1 kHz with depth 10 for a subscriber
+# that keeps up; but a recorder descheduled on a loaded 2-core machine fell
+# behind by more than 10 samples (a lock-step run at load 3 lost 29 of 6049
+# states to depth 10), and a lock-step loop runs as fast as the CPU allows.
+# 1000 samples (1 s at 1 kHz, about 100 kB) rides out such stalls; a
+# subscriber that keeps up sees no difference.
+PER_SAMPLE_DEPTH = 1000
+
+# /actuator/state, publisher (simulator or driver) and recorders.
+STATE = _reliable(PER_SAMPLE_DEPTH)
 
 # /actuator/state, the controller's subscription: keep last 1. The controller
 # always answers the newest sample; a queued older one would only be answered
@@ -49,9 +58,9 @@ STATE = _reliable(10)
 # waits for each answer, so there is never more than one sample in flight.
 STATE_LATEST = _reliable(1)
 
-# /actuator/command: keep last 10, as STATE (0 lost at 1 kHz). The simulator
-# applies the newest command and ignores older ones, so a queue never delays it.
-COMMAND = _reliable(10)
+# /actuator/command: as STATE. The simulator applies the newest command and
+# ignores older ones, so a queue never delays it.
+COMMAND = _reliable(PER_SAMPLE_DEPTH)
 
 # /reference: keep last 200 and transient local. The reference node publishes
 # ``lookahead`` (default 50 samples) ahead of the instant each sample is for, in
@@ -60,10 +69,9 @@ COMMAND = _reliable(10)
 # recorder started after the reference node), which volatile would drop.
 REFERENCE = _reliable(200, DurabilityPolicy.TRANSIENT_LOCAL)
 
-# /controller/status and /plant/truth: keep last 10, one message per sample like
-# STATE (0 lost at 1 kHz).
-STATUS = _reliable(10)
-TRUTH = _reliable(10)
+# /controller/status and /plant/truth: one message per sample, as STATE.
+STATUS = _reliable(PER_SAMPLE_DEPTH)
+TRUTH = _reliable(PER_SAMPLE_DEPTH)
 
 # /clock (lock-step only): reliable, keep last 1: only the newest time matters.
 # rclpy's TimeSource subscribes best effort, depth 1, which a reliable
