@@ -71,7 +71,8 @@ from hosm_ros.core.errors import ParameterError
 from hosm_ros.drivers.backend import BACKENDS, DaqBackend, create_backend
 from hosm_ros.drivers.calibration import SENSORS, Calibration, load_calibration
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
-from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, freeze_startup_objects, set_realtime_priority
+from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
+                                     set_realtime_priority, set_stamp)
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -111,16 +112,7 @@ SPECS = [
 ]
 
 
-def _stamp(msg, ns: int) -> None:
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
 
-
-def _percentiles(values) -> str:
-    if not values:
-        return "n/a"
-    v = sorted(values)
-    pick = lambda q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
-    return f"p50 {pick(0.5) * 1e3:.3f} / p99 {pick(0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
 
 
 class HardwareDriver(Node):
@@ -378,7 +370,7 @@ class HardwareDriver(Node):
                                        "synchronized to this one?")
         position, velocity, pressure_p, pressure_n = self.calibration.to_si(raw.volts)
         s = self._state
-        _stamp(s, raw.t_ns)
+        set_stamp(s, raw.t_ns)
         s.sample = sample
         s.position, s.velocity, s.pressure_p, s.pressure_n = position, velocity, pressure_p, pressure_n
         bad = [name for name, x in zip(SENSORS, (position, velocity, pressure_p, pressure_n)) if x != x]
@@ -409,8 +401,8 @@ class HardwareDriver(Node):
                 f"commands applied {c['applied']} (late {c['late']}), ignored {c['ignored']}, ahead {c['ahead']}, "
                 f"rejected {c['rejected']}; watchdog timeouts "
                 f"{c['timeouts']} (silence before each: {silences}), safe writes {c['safe_writes']}; "
-                f"board-to-driver latency {_percentiles(self._rx_latency)}; state-to-command latency "
-                f"{_percentiles(self._cmd_latency)}; {transport}, write errors {c['write_errors']}")
+                f"board-to-driver latency {format_percentiles(self._rx_latency)}; state-to-command latency "
+                f"{format_percentiles(self._cmd_latency)}; {transport}, write errors {c['write_errors']}")
 
 
 def main(args=None):

@@ -56,7 +56,8 @@ from rosgraph_msgs.msg import Clock
 from hosm_ros import qos
 from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
-from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, freeze_startup_objects, set_realtime_priority
+from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
+                                     set_realtime_priority, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "plant_simulator"
@@ -122,16 +123,7 @@ class GraphTimeout(HosmError):
     """The graph did not connect within ``graph_timeout``."""
 
 
-def _stamp(msg, ns: int) -> None:
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
 
-
-def _percentiles(values: list[float]) -> str:
-    if not values:
-        return "n/a"
-    v = sorted(values)
-    pick = lambda q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
-    return f"p50 {pick(0.5) * 1e3:.3f} / p99 {pick(0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
 
 
 class PlantSimulator(Node):
@@ -216,7 +208,7 @@ class PlantSimulator(Node):
     def _publish(self, plant: Plant, k: int, stamp_ns: int) -> None:
         m = plant.measure()
         s = self._state
-        _stamp(s, stamp_ns)
+        set_stamp(s, stamp_ns)
         s.sample = k
         s.position, s.velocity, s.pressure_p, s.pressure_n = m.position, m.velocity, m.pressure_p, m.pressure_n
         self.state_pub.publish(s)  # first: what the loop waits on
@@ -226,7 +218,7 @@ class PlantSimulator(Node):
             self.clock_pub.publish(c)
         tr = plant.truth()
         g = self._truth
-        _stamp(g, stamp_ns)
+        set_stamp(g, stamp_ns)
         g.sample = k
         g.position, g.velocity, g.acceleration = tr.position, tr.velocity, tr.acceleration
         g.pressure_p, g.pressure_n, g.friction_force = tr.pressure_p, tr.pressure_n, tr.friction_force
@@ -417,8 +409,8 @@ class PlantSimulator(Node):
             f"published, commands answered in period {c['answered']} "
             f"({100.0 * c['answered'] / max(published, 1):.2f} %), late {c['late']}, missing {missing}, "
             f"ignored {c['ignored']}, "
-            f"invalid {c['invalid']}; command latency {_percentiles(self._latency)}; "
-            f"state publication lateness {_percentiles(self._lateness)}")
+            f"invalid {c['invalid']}; command latency {format_percentiles(self._latency)}; "
+            f"state publication lateness {format_percentiles(self._lateness)}")
 
 
 def main(args=None):

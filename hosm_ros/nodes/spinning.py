@@ -36,7 +36,8 @@ from rclpy.logging import LoggingSeverity
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 
-__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "freeze_startup_objects",
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "freeze_startup_objects", "set_stamp",
+           "format_percentiles",
            "set_realtime_priority"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the node's executor serves the other entities
@@ -184,3 +185,17 @@ class LoopLogger:
 
     def warn(self, key: str, text) -> bool:
         return self.log(key, LoggingSeverity.WARN, text)
+
+
+def set_stamp(msg, ns: int) -> None:
+    """Set ``msg.header.stamp`` to ``ns`` nanoseconds (exact: no float on the way)."""
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+
+
+def format_percentiles(values: list[float]) -> str:
+    """``p50 / p99 / max`` of durations in s, as ms, for the nodes' end-of-run summaries."""
+    if not values:
+        return "n/a"
+    v = sorted(values)
+    pick = lambda q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
+    return f"p50 {pick(0.5) * 1e3:.3f} / p99 {pick(0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
