@@ -73,7 +73,6 @@ End
 from __future__ import annotations
 
 import importlib
-import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -101,6 +100,7 @@ from hosm_ros.bag.reader import (
 from hosm_ros.bag.schema import has_header_and_sample
 from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
+from hosm_ros.nodes.spinning import note_signals
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
@@ -542,18 +542,8 @@ class BagPlayer(Node):
         return f"played {self.passes} pass(es): " + ", ".join(parts) + late + lockstep
 
 
-_SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
-_received: list[str] = []
-
-
-def _note_signal(signum, _frame) -> None:
-    """Python-level handler that rclpy's chains to: notes the signal (no KeyboardInterrupt)."""
-    _received.append(_SIGNAL_NAMES.get(signum, str(signum)))
-
-
 def main(args=None):
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _note_signal)
+    _received = note_signals()  # before rclpy.init, so its handlers chain to these
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
     logger = rclpy.logging.get_logger(NODE_NAME)
     node = None

@@ -84,7 +84,6 @@ from __future__ import annotations
 import importlib
 import json
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -110,6 +109,7 @@ from hosm_ros.bag import (
 from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
+from hosm_ros.nodes.spinning import note_signals
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "bag_recorder"
@@ -542,20 +542,8 @@ def spin_batched(executor: SingleThreadedExecutor, pause: float) -> None:
             time.sleep(pause)
 
 
-_SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
-_received: list[str] = []
-
-
-def _note_signal(signum, _frame) -> None:
-    """Python-level handler: rclpy's C handler chains to it; it only notes the signal."""
-    _received.append(_SIGNAL_NAMES.get(signum, str(signum)))
-
-
 def main(args=None):
-    # Installed first, so that rclpy's handlers (both signals) chain to these instead of
-    # to Python's default SIGINT handler, which would raise KeyboardInterrupt anywhere.
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _note_signal)
+    _received = note_signals()  # before rclpy.init, so its handlers chain to these
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
     logger = rclpy.logging.get_logger(NODE_NAME)
     node = None

@@ -47,7 +47,7 @@ from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.gains import load_gain_table
 from hosm_ros.core.nominal import fit_nominal_model
 from hosm_ros.core.plant import PlantParams
-from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, set_realtime_priority
+from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, apply_realtime_priority
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -255,11 +255,7 @@ class Controller(Node):
         self._hot = HotSubscriptions(self, hot, executor)
         priority = self.values["realtime_priority"]
         if priority and not self.lockstep:
-            error = set_realtime_priority(priority)
-            if error is None:
-                self.get_logger().info(f"SCHED_FIFO priority {priority}")
-            else:
-                self.get_logger().warn(f"{error}; running with normal scheduling")
+            apply_realtime_priority(self, priority)
         self._hot.spin()
 
     def destroy_node(self):

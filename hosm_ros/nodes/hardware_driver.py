@@ -72,7 +72,7 @@ from hosm_ros.drivers.backend import BACKENDS, DaqBackend, create_backend
 from hosm_ros.drivers.calibration import SENSORS, Calibration, load_calibration
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
-                                     set_realtime_priority, set_stamp)
+                                     apply_realtime_priority, set_stamp)
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -206,11 +206,7 @@ class HardwareDriver(Node):
         self._hot = HotSubscriptions(self, [self.command_sub], executor)
         priority = self.values["realtime_priority"]
         if priority:
-            error = set_realtime_priority(priority)  # every thread, the sample thread too
-            if error is None:
-                self.get_logger().info(f"SCHED_FIFO priority {priority}")
-            else:
-                self.get_logger().warn(f"{error}; running with normal scheduling")
+            apply_realtime_priority(self, priority)
         self._hot.spin()
 
     def destroy_node(self):

@@ -57,7 +57,7 @@ from hosm_ros import qos
 from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
-                                     set_realtime_priority, set_stamp)
+                                     apply_realtime_priority, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "plant_simulator"
@@ -271,11 +271,7 @@ class PlantSimulator(Node):
         self._hot = HotSubscriptions(self, [self.command_sub], executor)
         priority = self.values["realtime_priority"]
         if priority and self.timing == "realtime":
-            error = set_realtime_priority(priority)
-            if error is None:
-                self.get_logger().info(f"SCHED_FIFO priority {priority}")
-            else:
-                self.get_logger().warn(f"{error}; running with normal scheduling")
+            apply_realtime_priority(self, priority)
         self.wait_for_graph(executor)
         self.get_logger().info(
             f"starting ({self.timing}, {1.0 / self.params.sampling_period:g} Hz"

@@ -28,6 +28,7 @@ from __future__ import annotations
 import gc
 import math
 import os
+import signal
 import time
 
 from rclpy.executors import ExternalShutdownException
@@ -36,7 +37,7 @@ from rclpy.logging import LoggingSeverity
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 
-__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "freeze_startup_objects", "set_stamp",
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "freeze_startup_objects", "set_stamp", "apply_realtime_priority", "note_signals",
            "format_percentiles",
            "set_realtime_priority"]
 
@@ -199,3 +200,34 @@ def format_percentiles(values: list[float]) -> str:
     v = sorted(values)
     pick = lambda q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
     return f"p50 {pick(0.5) * 1e3:.3f} / p99 {pick(0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
+
+
+def apply_realtime_priority(node, priority: int) -> None:
+    """:func:`set_realtime_priority`, logging the outcome on ``node`` (0: nothing)."""
+    if not priority:
+        return
+    error = set_realtime_priority(priority)
+    if error is None:
+        node.get_logger().info(f"SCHED_FIFO priority {priority}")
+    else:
+        node.get_logger().warn(f"{error}; running with normal scheduling")
+
+
+_SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+
+
+def note_signals() -> list[str]:
+    """Install Python handlers for SIGINT and SIGTERM that only note the signal.
+
+    Call before ``rclpy.init``: rclpy's handlers then chain to these instead of
+    Python's default SIGINT handler, which would raise KeyboardInterrupt anywhere
+    (in the middle of a callback). Returns the list the names are appended to.
+    """
+    received: list[str] = []
+
+    def _note(signum, _frame) -> None:
+        received.append(_SIGNAL_NAMES.get(signum, str(signum)))
+
+    for signum in _SIGNAL_NAMES:
+        signal.signal(signum, _note)
+    return received
