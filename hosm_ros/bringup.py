@@ -210,8 +210,11 @@ class Bringup:
     def _children(self, params: dict) -> dict[str, Child]:
         a = self.args
         lockstep = a.timing == "lockstep"
+        # /actuator/state subscriptions before sample 0: the controller, the recorder, and
+        # in real time the reference (its first state sample starts the task).
+        state_subscribers = 1 + (not a.no_bag) + (not lockstep)
         sim = {"timing": a.timing, "duration": self.duration,
-               "wait_for_subscribers": 1 if a.no_bag else 2, "graph_timeout": SIM_GRAPH_TIMEOUT,
+               "wait_for_subscribers": state_subscribers, "graph_timeout": SIM_GRAPH_TIMEOUT,
                "settle_time": SETTLE_TIME, "progress_period": PROGRESS_PERIOD}
         if a.seed is not None:
             sim["seed"] = a.seed

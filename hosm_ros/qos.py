@@ -26,7 +26,7 @@ the ``sample`` counter every message carries (a gap of n means n - 1 missed).
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["STATE", "STATE_LATEST", "COMMAND", "REFERENCE", "STATUS", "TRUTH", "CLOCK"]
+__all__ = ["STATE", "STATE_LATEST", "COMMAND", "REFERENCE", "STATUS", "TRUTH", "CLOCK", "DIAGNOSTICS"]
 
 
 def _reliable(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -> QoSProfile:
@@ -77,6 +77,10 @@ TRUTH = _reliable(PER_SAMPLE_DEPTH)
 # rclpy's TimeSource subscribes best effort, depth 1, which a reliable
 # publisher serves (reliable offered, best effort requested is compatible).
 CLOCK = _reliable(1)
+
+# /diagnostics: reliable, keep last 10, volatile (the system default that
+# diagnostic_updater publishes with): one message per node and second.
+DIAGNOSTICS = _reliable(10)
 
 # (The bag recorder adapts its requests to the publishers' offers, as rosbag2
 # does, with a deep queue of its own: parameter queue_depth.)

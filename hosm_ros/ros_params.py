@@ -12,7 +12,9 @@ naming the parameter, its value and what is allowed; each node's ``main()``
 turns that into a logged error and exit status 2.
 
 Changes at run time (``set_parameters``) are refused with the reason
-"read-only while running", unless the spec is marked ``dynamic``.
+"read-only while running", unless the spec is marked ``dynamic``: those are
+checked against their spec and then by the node's ``on_change`` hook, and
+refused with the reason (naming the parameter and what is allowed) or applied.
 
 Examples
 --------
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -182,13 +184,19 @@ def _check(spec: ParamSpec, value: Any) -> Any:
     return value
 
 
-def declare(node: Node, specs: Iterable[ParamSpec]) -> dict[str, Any]:
+def declare(node: Node, specs: Iterable[ParamSpec],
+            on_change: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Declare every parameter of ``specs`` on ``node``; return ``{name: value}``.
 
     Start-up overrides (``-p``, ``--params-file``) are taken into account; an
     integer given for a float parameter (``-p duration:=6``) is accepted as that
-    float. Registers the callback that refuses run-time changes of the
-    non-dynamic parameters.
+    float. Registers the callback that checks run-time changes
+    (``set_parameters``): a non-dynamic parameter is refused with
+    :data:`READ_ONLY_REASON`; a dynamic one is checked as at start (type, range,
+    choices), then handed to ``on_change`` as ``{name: value}``, which applies it
+    or raises :class:`ParameterError` to refuse it. Refused changes leave every
+    value as it was and name the reason in the ``SetParametersResult``; accepted
+    ones are written into the returned dict too.
 
     Raises
     ------
@@ -223,12 +231,29 @@ def declare(node: Node, specs: Iterable[ParamSpec]) -> dict[str, Any]:
             raise ParameterError(spec.name, f"must be {spec.allowed()} ({exc})") from None
         values[spec.name] = _check(spec, param.value)
 
-    dynamic = {s.name for s in specs if s.dynamic}
+    dynamic = {s.name: s for s in specs if s.dynamic}
 
     def _on_set(params: list[Parameter]) -> SetParametersResult:
+        # All or nothing: the first parameter refused refuses the call, and the node
+        # keeps every old value (rclpy sets none of them then).
+        changes: dict[str, Any] = {}
         for p in params:
-            if p.name not in dynamic:
+            spec = dynamic.get(p.name)
+            if spec is None:
                 return SetParametersResult(successful=False, reason=f"{p.name}: {READ_ONLY_REASON}")
+            value = p.value
+            if spec.type is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            try:
+                changes[p.name] = _check(spec, value)
+            except ParameterError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        if on_change is not None:
+            try:
+                on_change(changes)
+            except ParameterError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        values.update(changes)
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(_on_set)

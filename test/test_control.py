@@ -3,7 +3,7 @@ the derivation of beta_0/gamma_0 against a second implementation, the MIMO
 pressure loop alone, and bounded outputs for any input."""
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import pytest

@@ -404,9 +404,10 @@ def driver_summary(log):
 
 # A shortened Figure 2 task: both moves (0.924 s each, 0.59 m/s, 2.2 m/s^2), 0.5 s rests.
 # The reference publishes the initial rest until the first state sample arrives and
-# starts the task start_delay later; the plant starts at the same instant (the
-# simulator's sample 0, fake_daq's first command), so 1 s + 0.5 s of rest precede the
-# first move in both runs.
+# starts the task start_delay after the stream's sample 0, however late it saw it; the
+# plant starts at that instant (the simulator's sample 0; fake_daq's first command, a
+# few periods after its sample 0), so 1 s + 0.5 s of rest precede the first move in
+# both runs.
 REFERENCE_ARGS = ['-p', 'rest_initial:=0.5', '-p', 'rest_middle:=0.5', '-p', 'rest_final:=0.5',
                   '-p', 'start_delay:=1.0']
 PLANT_DURATION = 4.5  # s of plant time: the task ends 4.35 s after the reference starts
@@ -449,7 +450,7 @@ def _simulator_run(tmp, env):
             recorder.wait_for(pattern)
         procs.append(sim := Proc('plant_simulator', [
             str(BIN / 'plant_simulator'), '--ros-args', '-p', f'duration:={PLANT_DURATION}',
-            '-p', 'wait_for_subscribers:=2', '-p', 'graph_timeout:=60.0', *RT_NODE], tmp, env))
+            '-p', 'wait_for_subscribers:=3', '-p', 'graph_timeout:=60.0', *RT_NODE], tmp, env))
         rc = sim.wait(START_TIMEOUT + PLANT_DURATION * 5)
         assert rc == 0, sim.log
         time.sleep(0.3)  # the last answers reach the recorder

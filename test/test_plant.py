@@ -1,7 +1,5 @@
 """The plant model against physics: the polytropic law, ISO 6358, friction, validation."""
 
-import math
-
 import pytest
 
 from hosm_ros.core.errors import ParameterError

@@ -36,9 +36,7 @@ import sys
 import time
 from bisect import bisect_left, insort
 
-import rclpy
 from hosm_ros_msgs.msg import ActuatorState, ControllerStatus, Reference, ValveCommand
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from hosm_ros import qos
@@ -47,7 +45,7 @@ from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.gains import load_gain_table
 from hosm_ros.core.nominal import fit_nominal_model
 from hosm_ros.core.plant import PlantParams
-from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, apply_realtime_priority
+from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, apply_realtime_priority, run_node
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -248,7 +246,7 @@ class Controller(Node):
         s.compute_time = time.perf_counter() - start
         self.status_pub.publish(s)
 
-    def spin(self, executor) -> None:
+    def run(self, executor) -> None:
         """Serve the subscriptions until shutdown: references, states and ``/clock``
         waited on alone (see :mod:`hosm_ros.nodes.spinning`), the rest by ``executor``."""
         hot = [self.reference_sub, self.state_sub] + [s for s in self.subscriptions if s.topic_name == "/clock"]
@@ -270,30 +268,7 @@ class Controller(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = Controller()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        node.spin(executor)
-    except (ParameterError, HosmError) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f"invalid parameter {exc}")
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # SIGINT / SIGTERM: the normal way to stop a node (Jazzy raises either)
-    except Exception:
-        if rclpy.ok():
-            raise
-        # A signal shut the context down while the node was being built (RCLError).
-    finally:
-        if node is not None:
-            summary = node.summary()
-            node.destroy_node()  # first: a logger of a live node publishes to the dead /rosout
-            rclpy.logging.get_logger(NODE_NAME).info(summary)
-        rclpy.try_shutdown()
-    sys.exit(status)
+    sys.exit(run_node(NODE_NAME, Controller, {HosmError: 2}, args))  # HosmError: a bad gain table
 
 
 if __name__ == "__main__":

@@ -63,7 +63,6 @@ from collections import deque
 
 import rclpy
 from hosm_ros_msgs.msg import ActuatorState, ValveCommand
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from hosm_ros import qos
@@ -72,7 +71,7 @@ from hosm_ros.drivers.backend import BACKENDS, DaqBackend, create_backend
 from hosm_ros.drivers.calibration import SENSORS, Calibration, load_calibration
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
-                                     apply_realtime_priority, set_stamp)
+                                     apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -200,9 +199,11 @@ class HardwareDriver(Node):
         self._thread = threading.Thread(target=self._sample_loop, name="hardware_driver_samples", daemon=True)
         self._thread.start()
 
-    def spin(self, executor) -> None:
-        """Serve the command subscription until shutdown: waited on alone (see
-        :mod:`hosm_ros.nodes.spinning`), the rest (parameter services) by ``executor``."""
+    def run(self, executor) -> None:
+        """Start, then serve the command subscription until shutdown: waited on alone
+        (see :mod:`hosm_ros.nodes.spinning`), the rest (parameter services) by ``executor``."""
+        self.start()
+        freeze_startup_objects()
         self._hot = HotSubscriptions(self, [self.command_sub], executor)
         priority = self.values["realtime_priority"]
         if priority:
@@ -214,7 +215,7 @@ class HardwareDriver(Node):
             self._hot.destroy()
         return super().destroy_node()
 
-    def stop(self) -> None:
+    def close(self) -> None:
         """Stop the sample thread, write the safe command, close the board."""
         self._stop.set()
         if self._thread is not None:
@@ -403,33 +404,7 @@ class HardwareDriver(Node):
 
 def main(args=None):
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = HardwareDriver()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        node.start()
-        freeze_startup_objects()
-        node.spin(executor)
-    except ParameterError as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f"invalid parameter {exc}")
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # SIGINT / SIGTERM: the normal way to stop a node (Jazzy raises either)
-    except Exception:
-        if rclpy.ok():
-            raise
-        # A signal shut the context down while the node was being built (RCLError).
-    finally:
-        if node is not None:
-            node.stop()  # the safe command, whatever ended the node
-            summary = node.summary()
-            node.destroy_node()  # first: a logger of a live node publishes to the dead /rosout
-            rclpy.logging.get_logger(NODE_NAME).info(summary)
-        rclpy.try_shutdown()
-    sys.exit(status)
+    sys.exit(run_node(NODE_NAME, HardwareDriver, args=args))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,10 @@ Timing (parameter ``timing``)
         samples are t_k = k T from sim time 0, the instants of
         :func:`hosm_ros.core.closedloop.simulate`, so a lock-step graph reproduces
         ``hosm-sim`` exactly. A command that does not come in time is counted
-        missing and the previous one is held.
+        missing and the previous one is held. While it waits, ``/clock`` is
+        published again (same time) every ``CLOCK_REPEAT`` s: a node whose
+        ``/clock`` subscription matched after the tick (the reference, which
+        publishes ahead on each tick) would otherwise wait for ever.
     ``realtime``
         Wall clock: sample k at t_k = t_0 + k T (t_0 on the T grid of the system
         clock), absolute deadlines so that late wake-ups do not accumulate. Each
@@ -46,10 +49,8 @@ import sys
 import time
 from dataclasses import replace
 
-import rclpy
 from hosm_ros_msgs.msg import ActuatorState, PlantTruth, ValveCommand
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
@@ -57,7 +58,7 @@ from hosm_ros import qos
 from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
-                                     apply_realtime_priority, set_stamp)
+                                     apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "plant_simulator"
@@ -66,6 +67,7 @@ GRAPH_POLL = 0.05  # s, how often the start-up wait looks at the graph
 ACK_TIMEOUT = 2.0  # s, at the end: wait this long for subscribers to acknowledge
 LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
 MAX_LAG_PERIODS = 3  # realtime: a sample due longer ago than this many periods is skipped
+CLOCK_REPEAT = 0.05  # s, wall: lock-step, /clock said again while a command is this late
 
 _D = PlantParams()
 SPECS = [
@@ -164,7 +166,8 @@ class PlantSimulator(Node):
         # Real time: commands received, (received_ns, sample, u_p, u_n), in arrival order.
         self._inbox: list[tuple[int, int, float, float]] = []
         self._published = -1  # last sample published
-        self.counts = {"answered": 0, "late": 0, "missing": 0, "ignored": 0, "invalid": 0, "skipped": 0}
+        self.counts = {"answered": 0, "late": 0, "missing": 0, "ignored": 0, "invalid": 0, "skipped": 0,
+                       "clock_repeats": 0}
         self._latency: list[float] = []  # s, command arrival - sample instant (real time)
         self._lateness: list[float] = []  # s, state publication - sample instant (real time)
         self._loop_log = LoopLogger(self.get_logger(), LOG_PERIOD)
@@ -297,14 +300,23 @@ class PlantSimulator(Node):
             self._expected, self._answer = k, None
             self._publish(plant, k, stamp_ns)
             deadline = time.monotonic() + timeout
+            repeat = time.monotonic() + CLOCK_REPEAT
             while self._answer is None:
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0.0:
                     self.counts["missing"] += 1
                     self._warn("timeout", lambda: f"no command for sample {k} within {timeout:g} s; "
                                                   "holding the last one")
                     break
-                self._wait(left * 1e9)
+                if now >= repeat:
+                    # A subscription matched after this tick went out never got it (volatile),
+                    # and a node waiting on /clock (the reference, to publish ahead) would
+                    # wait for ever: say the same time again.
+                    self.clock_pub.publish(self._clock_msg)
+                    self.counts["clock_repeats"] += 1
+                    repeat = now + CLOCK_REPEAT
+                self._wait(min(left, repeat - now) * 1e9)
             if self._answer is not None:
                 u = self._answer
                 self.counts["answered"] += 1
@@ -397,7 +409,7 @@ class PlantSimulator(Node):
             return (
                 f"summary: {n} samples ({n * self.params.sampling_period:.3f} s simulated) in {wall:.2f} s "
                 f"wall, {n / wall:.0f} samples/s; commands answered {c['answered']}, missing {c['missing']}, "
-                f"ignored {c['ignored']}, invalid {c['invalid']}")
+                f"ignored {c['ignored']}, invalid {c['invalid']}; /clock repeated {c['clock_repeats']} times")
         published = n - c["skipped"]
         missing = published - c["answered"] - c["late"]
         return (
@@ -410,34 +422,7 @@ class PlantSimulator(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = PlantSimulator()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        node.run(executor)
-    except ParameterError as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f"invalid parameter {exc}")
-        status = 2
-    except GraphTimeout as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(str(exc))
-        status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # SIGINT / SIGTERM: the normal way to stop a node (Jazzy raises either)
-    except Exception:
-        if rclpy.ok():
-            raise
-        # A signal shut the context down while the node was being built (RCLError).
-    finally:
-        if node is not None:
-            summary = node.summary()
-            node.destroy_node()  # first: a logger of a live node publishes to the dead /rosout
-            if summary:
-                rclpy.logging.get_logger(NODE_NAME).info(summary)
-        rclpy.try_shutdown()
-    sys.exit(status)
+    sys.exit(run_node(NODE_NAME, PlantSimulator, {GraphTimeout: 1}, args))
 
 
 if __name__ == "__main__":

@@ -21,8 +21,11 @@ Timing
         (the simulator uses the same grid, so stamps match exactly); a wall timer
         publishes up to now + lookahead every ``PUBLISH_PERIOD``: the initial
         rest until the first ``/actuator/state`` sample arrives (the loop runs; the
-        subscription is then dropped), then the task from ``start_delay`` later
-        (at least ``lookahead``: what is published stays). The controller so has a
+        subscription is then dropped), then the task from ``start_delay`` after
+        the later of this node's start and the plant's sample 0 (the first
+        sample's stamp less ``sample`` periods, so a node that saw the stream
+        late, discovery being slow, still starts on time; never before what was
+        already published: what is published stays). The controller so has a
         reference, holding the start position, from the simulator's first sample.
 
 The ``/reference`` QoS keeps the last 200 samples for late subscribers
@@ -34,16 +37,14 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
 from hosm_ros_msgs.msg import ActuatorState, Reference
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
-from hosm_ros.nodes.spinning import HotSubscriptions
+from hosm_ros.nodes.spinning import HotSubscriptions, run_node
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "reference"
@@ -155,21 +156,25 @@ class ReferenceNode(Node):
     def _on_first_state(self, msg: ActuatorState) -> None:
         if self.delay is not None:
             return
-        # The loop runs: the task starts start_delay after this sample, and after the
-        # initial-rest samples already published.
+        # The loop runs: the task starts start_delay after the later of this node's start
+        # and the plant's sample 0 (this sample's stamp less `sample` periods: the same
+        # instant however late this node saw the stream), and after the initial-rest
+        # samples already published.
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        k_first = max((stamp - self._start_ns) // self.period_ns, 0)
-        self.delay = max(k_first + self._delay_samples, self._next)
+        k_zero = max((stamp - msg.sample * self.period_ns - self._start_ns) // self.period_ns, 0)
+        self.delay = max(k_zero + self._delay_samples, self._next)
         self.destroy_subscription(self._state_sub)
         self._state_sub = None
+        late = "" if self.delay == k_zero + self._delay_samples else " (late: after what was already published)"
         self.get_logger().info(f"first state sample {msg.sample}: the task starts at reference sample "
-                               f"{self.delay}, {(self.delay - k_first) * self.period:.3f} s later")
+                               f"{self.delay}, {(self.delay - k_zero) * self.period:.3f} s after the later of "
+                               f"this node's start and the plant's sample 0{late}")
 
     def _on_publish_timer(self) -> None:
         self._publish_until(time.time_ns())
 
     # -- spinning --------------------------------------------------------------------
-    def spin(self, executor) -> None:
+    def run(self, executor) -> None:
         """Until shutdown. Lock-step: ``/clock`` (1 message per sample, to this node's
         subscription and its TimeSource's) waited on alone, see
         :mod:`hosm_ros.nodes.spinning`; real time: the executor (timers)."""
@@ -186,28 +191,7 @@ class ReferenceNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = ReferenceNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        node.spin(executor)
-    except ParameterError as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f"invalid parameter {exc}")
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # SIGINT / SIGTERM: the normal way to stop a node (Jazzy raises either)
-    except Exception:
-        if rclpy.ok():
-            raise
-        # A signal shut the context down while the node was being built (RCLError).
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    sys.exit(status)
+    sys.exit(run_node(NODE_NAME, ReferenceNode, args=args))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """What a 1 kHz rclpy loop needs that rclpy makes slow: waiting, logging, scheduling.
 
+(And :func:`run_node`, the ``main()`` the loop nodes share.)
+
 :class:`HotSubscriptions` waits on a node's 1 kHz subscriptions alone, the way
 ``rclpy.wait_for_message`` waits; :class:`LoopLogger` logs from the loop without
 rclpy's 3 ms caller lookup; :func:`set_realtime_priority` puts the process on
@@ -31,15 +33,15 @@ import os
 import signal
 import time
 
-from rclpy.executors import ExternalShutdownException
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.logging import LoggingSeverity
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 
-__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "freeze_startup_objects", "set_stamp", "apply_realtime_priority", "note_signals",
-           "format_percentiles",
-           "set_realtime_priority"]
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "apply_realtime_priority", "format_percentiles",
+           "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the node's executor serves the other entities
 FOREVER = -1  # rcl_wait timeout: block until something is ready
@@ -231,3 +233,50 @@ def note_signals() -> list[str]:
     for signum in _SIGNAL_NAMES:
         signal.signal(signum, _note)
     return received
+
+
+def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
+    """The ``main()`` of a loop node: build it, run it until a signal, return the exit status.
+
+    ``make()`` builds the node; ``node.run(executor)`` runs it until shutdown; then
+    ``node.close()`` (if it has one: the driver's safe command), and
+    ``node.summary()`` (if it has one; a line or None) is logged after ``destroy_node`` (a live node's logger would
+    publish to the dead ``/rosout``).
+
+    Exit status: 0 after SIGINT/SIGTERM (the normal way to stop a node; Jazzy
+    raises KeyboardInterrupt or ExternalShutdownException) or the end of the run;
+    2 for a :class:`~hosm_ros.core.errors.ParameterError` ("invalid parameter
+    ...", naming it); ``errors[type]`` for the error types given (their text
+    logged).
+    """
+    from hosm_ros.core.errors import ParameterError  # the core stays import-light
+
+    codes = {ParameterError: 2, **(errors or {})}
+    rclpy.init(args=args)
+    logger = rclpy.logging.get_logger(name)
+    node = None
+    status = 0
+    try:
+        node = make()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node.run(executor)
+    except tuple(codes) as exc:
+        status = next(code for kind, code in codes.items() if isinstance(exc, kind))
+        logger.error(f"invalid parameter {exc}" if isinstance(exc, ParameterError) else str(exc))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # A signal shut the context down while the node was being built (RCLError).
+    finally:
+        if node is not None:
+            if hasattr(node, "close"):
+                node.close()
+            summary = node.summary() if hasattr(node, "summary") else None
+            node.destroy_node()
+            if summary:
+                logger.info(summary)
+        rclpy.try_shutdown()
+    return status

@@ -7,12 +7,22 @@ uint8 MODE_MIMO=1          # 3-1 sliding mode on position and chamber-P pressure
 uint8 PHASE_REACHING=0     # algorithm step (i): reach S0 = Z2 + lambda_0 Z1 = 0
 uint8 PHASE_CONVERGING=1   # step (ii): lambda(tau) for tau in [0, t_F - epsilon]
 uint8 PHASE_HOLDING=2      # step (iii): lambda(t_F - epsilon) from then on
-uint8 PHASE_FAULT=3        # no valid state: the safe command is published
+uint8 PHASE_FAULT=3        # no valid input: the safe command is published (see fault)
+
+uint8 FAULT_NONE=0             # the law's output was published
+uint8 FAULT_NO_STATE=1         # no state sample for longer than state_timeout (watchdog)
+uint8 FAULT_INVALID_STATE=2    # a state value not finite or outside its physical bounds
+uint8 FAULT_SAMPLE_ORDER=3     # a state sample not newer than the previous one
+uint8 FAULT_NO_REFERENCE=4     # no reference sample for the state's instant
+uint8 FAULT_INVALID_REFERENCE=5  # a reference value not finite
+uint8 FAULT_INVALID_OUTPUT=6   # the law returned a non-finite voltage
+uint8 FAULT_INACTIVE=7         # the node was deactivated (lifecycle): one safe command
 
 std_msgs/Header header     # stamp: copied from the state sample answered
 uint64 sample              # the ActuatorState.sample answered
 uint8 mode                 # one of MODE_*
 uint8 phase                # one of PHASE_*
+uint8 fault                # one of FAULT_*: why the safe command went out (FAULT_NONE otherwise)
 float64 tau                # s, time since t0 (start of step ii); 0 while reaching
 float64 sigma              # m, position error sigma_1 = y - y_ref (eq 5)
 float64 sigma_dot          # m/s, its first derivative

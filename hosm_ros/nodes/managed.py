@@ -1,0 +1,71 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Managed (lifecycle) nodes that start themselves: the ``autostart`` parameter.
+
+The controller and the hardware driver are ``rclpy.lifecycle.LifecycleNode``\\ s
+(the ros2_control model: commands flow only while ACTIVE). No lifecycle
+manager or ``ros2 lifecycle`` CLI is installed with the wheels, so by default
+the node configures and activates itself once constructed (:func:`autostart`);
+``-p autostart:=false`` leaves it *unconfigured*, for a manager to drive through
+the standard ``~/change_state`` service (``lifecycle_msgs/srv/ChangeState``).
+
+rclpy turns an exception raised in a transition callback into a bare ERROR
+with the reason lost; the nodes' callbacks therefore catch their own errors
+(a bad gain table, a board that does not open), keep them in
+:class:`Transitions` and return FAILURE, and :func:`autostart` raises the kept
+error, so that a node started with a bad file exits with status 2 naming it,
+as for a bad parameter.
+"""
+
+from __future__ import annotations
+
+from rclpy.lifecycle import TransitionCallbackReturn
+
+from hosm_ros.core.errors import HosmError
+from hosm_ros.ros_params import ParamSpec
+
+__all__ = ["AUTOSTART", "Transitions", "autostart", "state_label"]
+
+AUTOSTART = ParamSpec("autostart", bool, True, "", "configure and activate at start; false: stay "
+                      "unconfigured until a lifecycle manager calls ~/change_state", read_only=True)
+
+
+class Transitions:
+    """The error of the last failed transition callback, for :func:`autostart` to raise."""
+
+    def __init__(self):
+        self.error: HosmError | None = None
+
+    def run(self, step) -> TransitionCallbackReturn:
+        """Call ``step()``; SUCCESS, or FAILURE keeping the :class:`HosmError` it raised."""
+        try:
+            step()
+        except HosmError as exc:
+            self.error = exc
+            return TransitionCallbackReturn.FAILURE
+        self.error = None
+        return TransitionCallbackReturn.SUCCESS
+
+
+def state_label(node) -> str:
+    """The node's current lifecycle state: ``unconfigured``, ``inactive``, ``active`` ..."""
+    return node._state_machine.current_state[1]
+
+
+def autostart(node, transitions: Transitions) -> None:
+    """Configure and activate ``node`` if its ``autostart`` parameter is true.
+
+    Raises
+    ------
+    HosmError
+        The error a transition callback kept (a ``ParameterError`` naming the
+        parameter or file), or a plain :class:`HosmError` naming the transition
+        that failed without one.
+    """
+    if not node.get_parameter(AUTOSTART.name).value:
+        node.get_logger().info("autostart is false: unconfigured, waiting for ~/change_state")
+        return
+    for name, trigger in (("configure", node.trigger_configure), ("activate", node.trigger_activate)):
+        if trigger() != TransitionCallbackReturn.SUCCESS:
+            if transitions.error is not None:
+                raise transitions.error
+            raise HosmError(f"lifecycle transition {name} failed (state {state_label(node)})")
