@@ -34,6 +34,7 @@ Examples
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -103,20 +104,30 @@ class Diagnostics:
         the exception's text), never raised into the executor.
     hardware_id : str
         ``DiagnosticStatus.hardware_id`` (the board, the simulated bench).
-    period : float
-        s between reports.
+    period : float or None
+        s between reports; None: no timer, the node calls :meth:`due` from its own
+        loop (a node that never spins an executor, like ``bag_player``).
     """
 
     def __init__(self, node, task: str, report: Callable[[], Report], hardware_id: str = "",
-                 period: float = PERIOD):
+                 period: float | None = PERIOD):
         self._node = node
         self._report = report
         self._status = DiagnosticStatus(name=f"{node.get_fully_qualified_name().lstrip('/')}: {task}",
                                         hardware_id=hardware_id)
         self.publisher = node.create_publisher(DiagnosticArray, TOPIC, qos.DIAGNOSTICS)
-        self.timer = node.create_timer(period, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.timer = (None if period is None else
+                      node.create_timer(period, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME)))
         self.published = 0
         self.last: Report | None = None
+        self._next = time.monotonic() + PERIOD
+
+    def due(self) -> None:
+        """Publish if :data:`PERIOD` s have passed since the previous call that did."""
+        now = time.monotonic()
+        if now >= self._next:
+            self._next = now + PERIOD
+            self.publish()
 
     def publish(self) -> None:
         """Build and publish one report now (the timer's callback)."""
@@ -134,7 +145,8 @@ class Diagnostics:
         self.last = r
 
     def destroy(self) -> None:
-        self._node.destroy_timer(self.timer)
+        if self.timer is not None:
+            self._node.destroy_timer(self.timer)
         self._node.destroy_publisher(self.publisher)
 
 

@@ -241,11 +241,8 @@ def declare(node: Node, specs: Iterable[ParamSpec],
             spec = dynamic.get(p.name)
             if spec is None:
                 return SetParametersResult(successful=False, reason=f"{p.name}: {READ_ONLY_REASON}")
-            value = p.value
-            if spec.type is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            try:
-                changes[p.name] = _check(spec, value)
+            try:  # (an int for a float parameter never gets here: rclpy refuses its type first)
+                changes[p.name] = _check(spec, p.value)
             except ParameterError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
         if on_change is not None:

@@ -11,7 +11,8 @@ run is kept on this machine and on a DDS domain of its own:
   install prefix), so ``ament_index_python`` finds the packages even without make.
 
 Subprocesses inherit ``os.environ``; the :func:`ros_env` fixture returns a copy of it
-for ``subprocess`` calls that want to add variables of their own.
+for ``subprocess`` calls that want to add variables of their own. :func:`node` is an
+rclpy node of the test process on a context of its own.
 """
 
 import os
@@ -43,3 +44,17 @@ def ros_env():
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
     assert env['ROS_DOMAIN_ID'] == str(ROS_DOMAIN_ID)
     return env
+
+
+@pytest.fixture(scope='module')
+def node(request):
+    """A node of this process, named after the test module, on its own context (so that
+    rclpy's signal handlers and other modules' contexts stay out of it)."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    n = rclpy.create_node(request.module.__name__.rpartition('.')[2], context=context)
+    yield n
+    n.destroy_node()
+    rclpy.shutdown(context=context)

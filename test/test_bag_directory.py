@@ -12,7 +12,6 @@ import errno
 import io
 import os
 import re
-import resource
 import signal
 import subprocess
 import sys
@@ -20,7 +19,6 @@ import time
 from pathlib import Path
 
 import pytest
-import rclpy
 import yaml
 from hosm_ros_msgs.msg import ActuatorState, ValveCommand
 from mcap.reader import make_reader
@@ -35,11 +33,9 @@ from hosm_ros.bag import BagWriter, QosProfile, read_bag, read_metadata
 from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter, bag_files, read_bag_info, unlisted_files
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.bag.recover import recover
+from recording import RECORDER, STOP_TIMEOUT, Recorder
 
 NS = 1_000_000_000
-RECORDER = [sys.executable, '-m', 'hosm_ros.nodes.bag_recorder']
-MATCH_TIMEOUT = 30.0  # s: recorder start and its 0.5 s graph poll on a busy 2-core machine
-STOP_TIMEOUT = 20.0
 STATE = 'hosm_ros_msgs/msg/ActuatorState'
 COMMAND = 'hosm_ros_msgs/msg/ValveCommand'
 
@@ -243,61 +239,10 @@ def test_write_error_ends_the_writer_and_the_closed_chunks_recover(tmp_path):
 
 # --- the recorder's files ------------------------------------------------------------------
 
-@pytest.fixture(scope='module')
-def node():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node('test_bag_directory', context=context)
-    yield n
-    n.destroy_node()
-    rclpy.shutdown(context=context)
-
-
-class Recorder:
-    """A ``bag_recorder`` process; its log (stdout + stderr) in a file."""
-
-    def __init__(self, tmp_path, path, *ros_args, file_size_limit=None):
-        self.path = path
-        self.log_path = tmp_path / f'recorder_{time.monotonic_ns()}.log'
-        self._log = open(self.log_path, 'wb')
-        preexec = None
-        if file_size_limit is not None:
-            def preexec():
-                resource.setrlimit(resource.RLIMIT_FSIZE, (file_size_limit, file_size_limit))
-                signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a kill
-        env = dict(os.environ)
-        assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
-        self.proc = subprocess.Popen([*RECORDER, '--ros-args', '-p', f'path:={path}', *ros_args],
-                                     env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True, preexec_fn=preexec)
-
-    def wait_matched(self, publishers):
-        deadline = time.monotonic() + MATCH_TIMEOUT
-        while any(p.get_subscription_count() == 0 for p in publishers):
-            assert self.proc.poll() is None, f'recorder exited early:\n{self.log}'
-            assert time.monotonic() < deadline, f'recorder never subscribed:\n{self.log}'
-            time.sleep(0.05)
-
-    def stop(self, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            self._log.close()
-
-    @property
-    def log(self):
-        return self.log_path.read_text(errors='replace')
-
-
 def record(node, tmp_path, path, *ros_args, seconds=2.0):
     """State and command at 1 kHz for ``seconds`` and a latched /note; what was sent."""
-    recorder = Recorder(tmp_path, path, '-p', 'topics:=[/actuator/state, /actuator/command, /note]',
-                        '-p', "settings:='{\"mode\": \"siso\"}'", *ros_args)
+    recorder = Recorder(tmp_path, '-p', 'topics:=[/actuator/state, /actuator/command, /note]',
+                        '-p', "settings:='{\"mode\": \"siso\"}'", *ros_args, path=path)
     state_pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
     command_pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
     note_pub = node.create_publisher(String, '/note', qos.REFERENCE)  # transient local
@@ -387,7 +332,7 @@ def test_every_file_the_recorder_writes_reads_in_rosbags_and_mcap(node, tmp_path
 def test_bad_storage_parameters_exit_2_naming_them(tmp_path, args, name):
     (tmp_path / 'exists').mkdir()
     args = [a.replace('{tmp}', str(tmp_path)) for a in args]
-    result = subprocess.run([*RECORDER, '--ros-args', *args], env=dict(os.environ),
+    result = subprocess.run([str(RECORDER), '--ros-args', *args], env=dict(os.environ),
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stdout + result.stderr
     assert re.search(rf'invalid parameter {name}: ', result.stderr), result.stderr
@@ -426,7 +371,7 @@ def recorded_line(log):
 
 def test_full_disk_stops_with_a_clear_error_and_the_file_recovers(node, tmp_path):
     path = tmp_path / 'full.mcap'
-    recorder = Recorder(tmp_path, path, '-p', 'topics:=[/big]', file_size_limit=FILE_LIMIT)
+    recorder = Recorder(tmp_path, '-p', 'topics:=[/big]', path=path, file_size_limit=FILE_LIMIT)
     try:
         sent = flood(recorder, node, until=lambda: False)
         rc = recorder.proc.wait(timeout=STOP_TIMEOUT)
@@ -454,8 +399,8 @@ def test_full_disk_stops_with_a_clear_error_and_the_file_recovers(node, tmp_path
 def test_full_disk_in_a_bag_directory_keeps_the_finished_files(node, tmp_path):
     """File 0 is closed by the duration split; file 1 then hits the size limit."""
     path = tmp_path / 'bag'
-    recorder = Recorder(tmp_path, path, '-p', 'topics:=[/big]', '-p', 'storage:=directory',
-                        '-p', 'max_bag_duration:=1.0', file_size_limit=FILE_LIMIT)
+    recorder = Recorder(tmp_path, '-p', 'topics:=[/big]', '-p', 'storage:=directory',
+                        '-p', 'max_bag_duration:=1.0', path=path, file_size_limit=FILE_LIMIT)
     try:
         # ~30 messages a second: 600 kB in the first second, below the limit...
         slow = flood(recorder, node, until=lambda: (path / 'bag_1.mcap').exists(), rate=25.0)

@@ -13,10 +13,8 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
-import rclpy
 import yaml
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,58 +29,10 @@ from rosgraph_msgs.msg import Clock
 
 from hosm_ros import qos
 from hosm_ros.bag import BagReadError, read_bag, read_metadata, sample_from_cdr, signals_from_bag
+from recording import MATCH_TIMEOUT, RECORDER, STOP_TIMEOUT, Recorder
 
-RECORDER = Path(sys.prefix) / 'bin' / 'bag_recorder'
-MATCH_TIMEOUT = 20.0  # s, recorder start (~1-2 s) plus its 0.5 s graph poll, on a busy machine
-STOP_TIMEOUT = 20.0  # s, SIGINT/SIGTERM to exit
 PERIOD = 0.001  # s, 1 kHz
 SETTINGS = {'mode': 'siso', 'mass': 32, 'note': 'bench 1'}
-
-
-@pytest.fixture(scope='module')
-def node():
-    """A node of this process on its own context (no signal handlers of rclpy here)."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node('test_bag_recorder', context=context)
-    yield n
-    n.destroy_node()
-    rclpy.shutdown(context=context)
-
-
-class Recorder:
-    """A ``bag_recorder`` process writing ``path``; its log (stdout + stderr) in a file."""
-
-    def __init__(self, tmp_path, env, *ros_args, path=None):
-        self.path = path or tmp_path / 'x.mcap'
-        self.log_path = tmp_path / f'recorder_{os.getpid()}_{time.monotonic_ns()}.log'
-        self._log = open(self.log_path, 'wb')
-        args = [str(RECORDER), '--ros-args', '-p', f'path:={self.path}', *ros_args]
-        self.proc = subprocess.Popen(args, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-
-    def stop(self, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            self._log.close()
-
-    @property
-    def log(self):
-        return self.log_path.read_text(errors='replace')
-
-
-def wait_matched(node, publishers, recorder):
-    deadline = time.monotonic() + MATCH_TIMEOUT
-    while any(p.get_subscription_count() == 0 for p in publishers):
-        assert recorder.proc.poll() is None, f'recorder exited early:\n{recorder.log}'
-        assert time.monotonic() < deadline, f'recorder never subscribed:\n{recorder.log}'
-        time.sleep(0.05)
 
 
 def publish_at_1khz(samples, tick):
@@ -120,12 +70,12 @@ def recording(node, tmp_path_factory):
     tmp = tmp_path_factory.mktemp('rec')
     env = dict(os.environ)
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
-    recorder = Recorder(tmp, env, '-p', f"settings:='{json.dumps(SETTINGS)}'")
+    recorder = Recorder(tmp, '-p', f"settings:='{json.dumps(SETTINGS)}'")
     state_pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
     command_pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
     diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', QoSProfile(depth=10))
     try:
-        wait_matched(node, [state_pub, command_pub, diag_pub], recorder)
+        recorder.wait_matched([state_pub, command_pub, diag_pub])
         hole = set(range(1000, 1005))
         sent_states, sent_commands = [], []
 
@@ -154,6 +104,14 @@ def recording(node, tmp_path_factory):
                 commands=sent_commands, diag=diag, hole=hole, hashes=hashes)
 
 
+def own_reports(recording) -> int:
+    """/diagnostics messages of the recorder itself (once a second: at least one in 2 s)."""
+    _, got = read_with_mcap(recording['path'])
+    own = [d for _, d in got['/diagnostics'] if d.status[0].name == 'bag_recorder: recording']
+    assert own
+    return len(own)
+
+
 def test_sigint_ends_with_status_0_and_a_valid_file(recording):
     assert recording['rc'] == 0, recording['log']
     summary, _ = read_with_mcap(recording['path'])
@@ -169,12 +127,13 @@ def test_every_message_published_is_recorded_once_in_order(recording):
     assert sorted(m.sample for m in commands) == list(range(2000))
     assert [(m.position, m.pressure_p) for m in states] == [
         (m.position, m.pressure_p) for m in recording['states']]
-    assert len(got['/diagnostics']) == 1
-    status = got['/diagnostics'][0][1].status[0]
+    ours = [d for _, d in got['/diagnostics'] if d.status[0].name != 'bag_recorder: recording']
+    assert len(ours) == 1
+    status = ours[0].status[0]
     assert (status.level, status.name, status.values[0].value) == (1, 'bag_recorder test', '1')
     counts = {summary.channels[c].topic: n
               for c, n in summary.statistics.channel_message_counts.items()}
-    assert counts == {'/actuator/state': 1995, '/actuator/command': 2000, '/diagnostics': 1}
+    assert counts == {'/actuator/state': 1995, '/actuator/command': 2000, '/diagnostics': 1 + own_reports(recording)}
 
 
 def test_times_are_reception_and_source(recording):
@@ -189,7 +148,8 @@ def test_times_are_reception_and_source(recording):
 def test_rosbags_reads_the_recording(recording):
     with AnyReader([recording['path']]) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-        assert counts == {'/actuator/state': 1995, '/actuator/command': 2000, '/diagnostics': 1}
+        assert counts == {'/actuator/state': 1995, '/actuator/command': 2000,
+                          '/diagnostics': 1 + own_reports(recording)}
         conn = [c for c in reader.connections if c.topic == '/actuator/command']
         samples = [reader.deserialize(raw, c.msgtype).sample
                    for c, _, raw in reader.messages(connections=conn)]
@@ -223,14 +183,15 @@ def test_settings_and_counts_are_stored_as_metadata(recording):
     assert counts['/diagnostics']['missed_gaps'] is None  # no sample field to count gaps on
     assert meta['hosm_ros_recording']['stop'] == 'SIGINT'
     info = yaml.safe_load(meta['rosbag2']['serialized_metadata'])['rosbag2_bagfile_information']
-    assert info['message_count'] == 1995 + 2000 + 1
+    assert info['message_count'] == 1995 + 2000 + 1 + own_reports(recording)
 
 
 def test_summary_line_per_topic_in_the_log(recording):
     log = recording['log']
     assert re.search(r'/actuator/state: 1995 messages, 5 missed \(gaps\), 0 lost \(QoS\)', log), log
     assert re.search(r'/actuator/command: 2000 messages, 0 missed \(gaps\), 0 lost \(QoS\)', log), log
-    assert re.search(r'/diagnostics: 1 messages, n/a missed \(gaps\), 0 lost \(QoS\)', log), log
+    diagnostics = rf'/diagnostics: {1 + own_reports(recording)} messages, n/a missed \(gaps\), 0 lost \(QoS\)'
+    assert re.search(diagnostics, log), log
     assert re.search(r'/clock: 0 messages, not subscribed', log), log
     assert 'Failed to publish log message' not in log
 
@@ -245,13 +206,13 @@ def test_signals_from_the_recording(recording):
 # --- other ends ----------------------------------------------------------------------
 
 def test_sigterm_closes_the_file_and_best_effort_clock_is_matched(node, tmp_path):
-    recorder = Recorder(tmp_path, dict(os.environ), '-p', 'topics:=[/actuator/state, /clock]')
+    recorder = Recorder(tmp_path, '-p', 'topics:=[/actuator/state, /clock]')
     pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
     # What simulators usually offer on /clock: a reliable request would never match it.
     clock_pub = node.create_publisher(Clock, '/clock', QoSProfile(
         depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     try:
-        wait_matched(node, [pub, clock_pub], recorder)
+        recorder.wait_matched([pub, clock_pub])
         publish_at_1khz(range(300), lambda k: pub.publish(stamped(ActuatorState, k)))
         for k in range(50):
             clock_pub.publish(Clock(clock=Time(sec=k)))
@@ -309,10 +270,10 @@ def test_exception_in_a_callback_still_leaves_a_valid_file(node, tmp_path):
 
 
 def test_sigkill_leaves_the_closed_chunks_readable(node, tmp_path):
-    recorder = Recorder(tmp_path, dict(os.environ), '-p', 'topics:=[/actuator/state]')
+    recorder = Recorder(tmp_path, '-p', 'topics:=[/actuator/state]')
     pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
     try:
-        wait_matched(node, [pub], recorder)
+        recorder.wait_matched([pub])
         publish_at_1khz(range(1200), lambda k: pub.publish(stamped(ActuatorState, k)))
         time.sleep(0.3)
         recorder.proc.kill()

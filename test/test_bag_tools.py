@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 import pytest
-import rclpy
 import yaml
 from hosm_ros_msgs.msg import ActuatorState, ValveCommand
 from mcap.opcode import Opcode
@@ -41,12 +40,12 @@ from hosm_ros.bag.recover import (
     recover,
 )
 from hosm_ros.cli import bag as bag_cli
+from recording import MATCH_TIMEOUT, RECORDER
 
 NS = 1_000_000_000
 T_NS = 1_000_000  # 1 kHz
 N = 1500  # samples per topic: ~14 chunks of 32 KiB
 SETTINGS = {'mode': 'mimo', 'mass_kg': '17', 'gains': 'default'}
-RECORDER = Path(sys.prefix) / 'bin' / 'bag_recorder'
 
 
 def stamped(cls, ns, **fields):
@@ -345,19 +344,8 @@ def test_bad_input_from_the_command_line_has_no_traceback(tmp_path):
 
 # --- kill -9 of the recorder ---------------------------------------------------------------
 
-@pytest.fixture(scope='module')
-def node():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node('test_bag_tools', context=context)
-    yield n
-    n.destroy_node()
-    rclpy.shutdown(context=context)
-
-
 LOSS_ALLOWED_S = 0.1  # the recorder may lose the open chunk: at most 100 ms of data
 KILL_AFTER_S = 1.5
-MATCH_TIMEOUT = 20.0
 
 
 @pytest.mark.skipif(not RECORDER.exists(), reason='bag_recorder is not installed')

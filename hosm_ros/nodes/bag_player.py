@@ -25,6 +25,11 @@ Timing
     the recorded CDR bytes, published as they are (``Publisher.publish(bytes)``: no
     deserialization).
 
+``/diagnostics``
+    Once a second of wall time (status ``bag_player: playback``, from the play
+    loop): position in the bag, messages sent, late ones (WARN). A bag's own
+    recorded ``/diagnostics`` is replayed beside it, like any topic.
+
 ``/clock``
     With ``publish_clock`` (default), ``rosgraph_msgs/Clock`` on ``/clock``: the log
     time of each message just before it goes out (when it advanced), and between
@@ -100,6 +105,7 @@ from hosm_ros.bag.reader import (
 from hosm_ros.bag.schema import has_header_and_sample
 from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
+from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
 from hosm_ros.nodes.spinning import note_signals
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -363,10 +369,29 @@ class BagPlayer(Node):
         self.passes = 0
         self.late = 0
         self.max_late = 0.0
+        self._sent = 0  # messages sent, all passes
+        self._position_ns = self.t0  # log time of the newest message sent
+        self._window = Window()
+        # No executor spins this node: the play loop calls due() (one report a second).
+        self.diagnostics = Diagnostics(self, "playback", self._report, hardware_id=str(self.path), period=None)
         log.info(f"bag {self.path}: {(self.bag_end - self.bag_start) / _NS:.3f} s, playing from "
                  f"{v['start_offset']:g} s at rate {self.rate:g}{', looping' if self.loop else ''}")
 
     # -- playing ------------------------------------------------------------------------
+    def _report(self) -> Report:
+        """/diagnostics: WARN when messages went out late (real time) or answers timed out
+        (lock-step) in the last second."""
+        d = self._window.delta({"sent": self._sent, "late": self.late, "timeouts": self.lockstep_timeouts})
+        values = {"bag": self.path, "position_s": (self._position_ns - self.bag_start) / _NS,
+                  "bag_duration_s": (self.bag_end - self.bag_start) / _NS, "rate_factor": self.rate,
+                  "messages_sent": self._sent, "rate_msg_per_s": d["sent"] / PERIOD, "passes": self.passes,
+                  "late_last_s": d["late"], "late_total": self.late, "max_late_ms": self.max_late * 1e3,
+                  "lockstep_timeouts_last_s": d["timeouts"]}
+        if d["late"] or d["timeouts"]:
+            return Report(WARN, f"{d['late']} message(s) more than {LATE * 1e3:g} ms late, {d['timeouts']} "
+                                f"lock-step timeout(s) in the last {PERIOD:g} s", values)
+        return Report(OK, "playing", values)
+
     def _publish_clock_at(self, ns: int) -> None:
         if self.clock_pub is not None and (self._clock_sent_ns is None or ns != self._clock_sent_ns):
             self._clock_message.clock.sec, self._clock_message.clock.nanosec = divmod(ns, _NS)
@@ -500,6 +525,9 @@ class BagPlayer(Node):
                 raise
             counts[topic] += 1
             sent += 1
+            self._sent += 1
+            self._position_ns = log_time
+            self.diagnostics.due()
             if lockstep and topic == self.lockstep_trigger:
                 wall0 += self._wait_for_answer(sample_from_cdr(data))  # the schedule waits too
             if due > next_status:

@@ -59,6 +59,12 @@ What it counts
     ``hosm_ros_recording``. Samples published before the subscription matched are
     not counted: the first sample received is stored as ``first_sample``.
 
+Diagnostics
+    ``/diagnostics`` once a second (:mod:`hosm_ros.diagnostics`), status
+    ``bag_recorder: recording``: the message rate, the samples missed and lost
+    in the last second (WARN) and in all, the topics still waiting for a
+    publisher; ERROR once a write failed. The recorder records its own reports.
+
 Stopping
     SIGINT and SIGTERM: rclpy's handlers (installed for both) shut the context down
     and wake the executor at once; the small Python handlers installed before
@@ -109,6 +115,7 @@ from hosm_ros.bag import (
 from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
+from hosm_ros.diagnostics import ERROR, OK, PERIOD, WARN, Diagnostics, Report, Window
 from hosm_ros.nodes.spinning import note_signals
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -330,6 +337,8 @@ class BagRecorder(Node):
             self._graph_timer = self.create_timer(GRAPH_PERIOD, self._on_graph_timer, clock=steady)
             self._status_timer = self.create_timer(STATUS_PERIOD, self._on_status_timer,
                                                    clock=steady)
+            self._window = Window()
+            self.diagnostics = Diagnostics(self, "recording", self._report, hardware_id=str(path))
             self._on_graph_timer()
         except BaseException:
             self._writer.close()  # main() never gets this node: close the file here
@@ -454,6 +463,26 @@ class BagRecorder(Node):
         return on_message
 
     # -- status and end ----------------------------------------------------------------
+    def _report(self) -> Report:
+        """/diagnostics: ERROR once a write failed; WARN on samples missed or lost in the
+        last second; OK otherwise (topics without a publisher yet are listed, not judged:
+        ``/plant/truth`` never comes from a hardware driver)."""
+        stats = self._stats.values()
+        totals = {"messages": sum(s.count for s in stats), "missed_gaps": sum(s.gaps for s in stats),
+                  "lost_qos": sum(s.lost for s in stats)}
+        d = self._window.delta(totals)
+        values = {"path": self._path, "messages_total": totals["messages"],
+                  "rate_msg_per_s": d["messages"] / PERIOD, "missed_gaps_total": totals["missed_gaps"],
+                  "missed_gaps_last_s": d["missed_gaps"], "lost_qos_total": totals["lost_qos"],
+                  "lost_qos_last_s": d["lost_qos"], "topics_recorded": len(self._stats),
+                  "topics_waiting": " ".join(self._waiting)}
+        if self.write_error is not None or self._writer.failed is not None:
+            return Report(ERROR, f"write failed: {self.write_error or self._writer.failed}", values)
+        if d["missed_gaps"] or d["lost_qos"]:
+            return Report(WARN, f"{d['missed_gaps']} samples missed and {d['lost_qos']} lost in the last "
+                                f"{PERIOD:g} s", values)
+        return Report(OK, f"recording {len(self._stats)} topic(s)", values)
+
     def _on_status_timer(self) -> None:
         now = time.monotonic()
         total = sum(s.count for s in self._stats.values())

@@ -28,6 +28,10 @@ Timing
         already published: what is published stays). The controller so has a
         reference, holding the start position, from the simulator's first sample.
 
+``/diagnostics`` once a second (status ``reference: trajectory``): samples
+published, how far ahead the newest went out (WARN below half the look-ahead
+in real time), where the task is.
+
 The ``/reference`` QoS keeps the last 200 samples for late subscribers
 (transient local), so the look-ahead must stay below that.
 """
@@ -44,6 +48,7 @@ from rosgraph_msgs.msg import Clock
 from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
+from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
 from hosm_ros.nodes.spinning import HotSubscriptions, run_node
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -111,6 +116,8 @@ class ReferenceNode(Node):
             log.warn(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
 
         # Endpoints last: once they are in the graph, the node is ready.
+        self._window = Window()
+        self.diagnostics = Diagnostics(self, "trajectory", self._report)
         self.reference_pub = self.create_publisher(Reference, "reference", qos.REFERENCE)
         self._msg = Reference()
         self._start_ns: int | None = None
@@ -172,6 +179,25 @@ class ReferenceNode(Node):
 
     def _on_publish_timer(self) -> None:
         self._publish_until(time.time_ns())
+
+    # -- diagnostics -----------------------------------------------------------------
+    def _report(self) -> Report:
+        """/diagnostics: how far ahead the newest sample went out (WARN below half the
+        look-ahead in real time: the controller may find no reference in time), the
+        samples published, where the task is."""
+        d = self._window.delta({"published": self._next})
+        ahead_ms = float("nan")
+        if self._next > 0 and not self.lockstep:
+            ahead_ms = ((self._start_ns + (self._next - 1) * self.period_ns) - time.time_ns()) * 1e-6
+        task = ("waiting for the first state sample" if self.delay is None
+                else f"task from reference sample {self.delay}")
+        values = {"samples_published": self._next, "rate_hz": d["published"] / PERIOD,
+                  "lookahead_ms": self.lookahead_ns * 1e-6, "ahead_ms": ahead_ms,
+                  "task_duration_s": self.trajectory.duration, "task": task}
+        if not self.lockstep and ahead_ms < 0.5 * self.lookahead_ns * 1e-6:
+            return Report(WARN, f"publishing late: the newest sample is {ahead_ms:.1f} ms ahead "
+                                f"(look-ahead {self.lookahead_ns * 1e-6:g} ms)", values)
+        return Report(OK, task, values)
 
     # -- spinning --------------------------------------------------------------------
     def run(self, executor) -> None:
