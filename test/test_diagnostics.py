@@ -8,6 +8,7 @@
 * ``reference`` and ``bag_recorder`` started as a user starts them report once a second.
 """
 
+import json
 import os
 import subprocess
 import sys
@@ -205,3 +206,31 @@ def test_recorder_reports_its_recording(listener, tmp_path):
     # It records /diagnostics (its own reports and this test's listener's peers): the
     # count grows, and the topics of the loop are still waiting for publishers.
     assert int(v["messages_total"]) >= 1 and "/actuator/state" in v["topics_waiting"]
+
+
+def test_monitor_prints_every_node_once(tmp_path):
+    """``hosm-diagnostics --once --json`` with a reference running: its status, as published."""
+    proc, out, name = _start("reference", tmp_path=tmp_path)
+    try:
+        deadline = time.monotonic() + WAIT
+        while "task of" not in out.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, out.read_text()
+            time.sleep(0.1)
+        result = subprocess.run([sys.executable, "-m", "hosm_ros.cli.diagnostics", "--once", "--json",
+                                 "--wait", "3"], capture_output=True, text=True, timeout=60)
+    finally:
+        assert _stop(proc) == 0, out.read_text()
+    assert result.returncode == 0, result.stderr
+    statuses = json.loads(result.stdout)
+    mine = statuses[f"{name}: trajectory"]
+    assert mine["level"] == "OK" and mine["values"]["lookahead_ms"] == "50" and mine["age_s"] < 1.5
+
+
+def test_monitor_says_when_nothing_is_heard():
+    # Domain 101: conftest.py gives test runs 1-100, and the default 0 is left to people.
+    env = dict(os.environ, ROS_DOMAIN_ID="101")
+    result = subprocess.run([sys.executable, "-m", "hosm_ros.cli.diagnostics", "--once", "--wait", "1"],
+                            capture_output=True, text=True, timeout=60, env=env)
+    assert result.returncode == 1
+    assert result.stdout.strip() == "(no status heard)"
+    assert f"no /diagnostics heard in 1 s (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})" in result.stderr
