@@ -16,7 +16,8 @@ plant_simulator:
     substeps: 5                 # RK4 steps per period (1 .. 1000)
     duration: 0.0               # s of simulated time, then exit 0; 0 = run until stopped
     lockstep_timeout: 2.0       # s (wall), lockstep: wait for a command before holding the last
-    command_timeout: 0.005      # s, realtime: no new command for longer is logged (0 .. 10)
+    command_timeout: 0.005      # s, realtime: no new command for longer -> safe command 0 V; > sampling_period (1e-4 .. 10), settable at run time
+    u_max: 10.0                 # V, commands with |u| above (or not finite) are rejected, never applied (0.1 .. 100)
     wait_for_subscribers: 1     # /actuator/state subscriptions needed before sample 0; 0 = none
     graph_timeout: 0.0          # s, exit 1 if the graph is not connected by then; 0 = wait forever
     settle_time: 0.2            # s (wall), wait after the graph is connected, before sample 0

@@ -13,13 +13,32 @@ data-acquisition board instead of a model (``docs/hardware-contract.md``):
   more than :data:`MAX_LAG_PERIODS` periods ago is dropped if a newer one is
   there, the rule of ``plant_simulator`` for its own samples). A reading outside
   its sensor's valid range is published as NaN.
-* every ``hosm_ros_msgs/ValveCommand`` on ``/actuator/command`` is checked and, if
-  valid, converted to DAC counts and written to the board at once (in the
-  subscription callback). Rejected (counted): a non-finite voltage or
-  ``|u| > u_max``. Ignored (counted): a command answering a sample not newer than
-  the one answered by the command in force, or a sample not published yet. A
-  command arriving more than T after its state is applied all the same (it is the
-  newest) and counted late.
+* every ``hosm_ros_msgs/ValveCommand`` on ``/actuator/command`` is judged by the
+  rules both driver sides share (:mod:`hosm_ros.drivers.safety`) and, if it is
+  to be applied, converted to DAC counts and written to the board at once (in the
+  subscription callback). Rejected (counted, never written): a non-finite
+  voltage or ``|u| > u_max``. Ignored (counted): a command answering a sample not
+  newer than the one answered by the command in force, except a second answer to
+  that same sample which is the safe command (written: ``retracted``, the
+  controller taking its answer back); ``ahead``: a sample not published yet. A
+  command arriving more than T after its state is applied all the same (it is
+  the newest) and counted late; a published sample no applied command answered
+  is counted missing (when a newer one is applied).
+
+Lifecycle (a managed node, ``rclpy.lifecycle``; :mod:`hosm_ros.nodes.managed`)
+    *unconfigured* (board closed) -> ``configure``: the calibration is loaded, the
+    board opened, the safe command written, the sample thread started: states
+    are published from here on -> *inactive*: every command is ignored and
+    counted (``while inactive``), the safe command is held (written again with
+    every board sample) -> ``activate``: commands are applied, the watchdog is
+    armed (from the first command) -> *active* -> ``deactivate``: the safe
+    command is written -> *inactive*. ``cleanup`` and ``shutdown`` stop the
+    sample thread, write the safe command and close the board. With
+    ``autostart`` (default) the node configures and activates itself; a bad
+    calibration file then exits with status 2 naming the file and the field. With
+    ``autostart:=false`` it waits, unconfigured, for ``~/change_state``; a failed
+    configure is logged and leaves it unconfigured (a corrected file is read on
+    the next ``configure``).
 
 Watchdog
     If no command has been applied for more than ``command_timeout`` the driver
@@ -30,14 +49,28 @@ Watchdog
     safe, the safe command is written again with every board sample (a lost
     datagram is repaired, a board-side watchdog is fed), until a valid command
     answering a newer sample arrives. The safe command is also written when the
-    driver starts and when it exits.
+    board is opened and when the driver exits.
+
+Diagnostics
+    ``/diagnostics`` once a second, status ``hardware_driver: loop``: lifecycle
+    state, state rate, counts of the last second and in all, latencies, the
+    watchdog, the publishers on ``/actuator/command``. ERROR while the watchdog
+    holds the safe state, with no board sample in the last second (configured),
+    or with more than one publisher on ``/actuator/command``; WARN after a trip,
+    a rejected, early, late or missing command, an overrun, a board gap or an
+    out-of-range reading in the last second, or commands arriving while not
+    active; OK otherwise.
+
+Parameters changed at run time (``set_parameters``): ``command_timeout`` (must
+stay above ``sampling_period``) and ``u_max``; the others are read-only.
 
 Threads
     The sample loop runs in its own thread (blocking reads of the board, then
     publish); the main thread waits on the command subscription alone
     (:class:`hosm_ros.nodes.spinning.HotSubscriptions`, the executor serving the
-    parameter services now and then) and runs the command callback. Writes to the
-    board and the watchdog's state share one lock. Warnings from either loop go
+    parameter and lifecycle services and the diagnostics timer every 0.1 s) and
+    runs the command callback and the transitions. Writes to the board and the
+    watchdog's state share one lock. Warnings from either loop go
     through :class:`~hosm_ros.nodes.spinning.LoopLogger` (once a second per kind).
     ``realtime_priority`` > 0 puts both threads on ``SCHED_FIFO``.
 
@@ -48,14 +81,14 @@ Clock
     logged.
 
 Stopping: SIGINT or SIGTERM; the safe command is written, the summary (samples,
-gaps, overruns, commands applied, late, ignored, ahead, rejected, watchdog events
-with the shortest, longest and last silence before one, latencies) is logged;
-exit status 0. Invalid parameters or calibration: exit status 2.
+gaps, overruns, commands applied, late, missing, retracted, ignored, ahead,
+rejected, while inactive, watchdog events with the shortest, longest and last
+silence before one, latencies) is logged; exit status 0. Invalid parameters or
+calibration: exit status 2.
 """
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
@@ -63,20 +96,23 @@ from collections import deque
 
 import rclpy
 from hosm_ros_msgs.msg import ActuatorState, ValveCommand
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode
 
 from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
+from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window
 from hosm_ros.drivers.backend import BACKENDS, DaqBackend, create_backend
 from hosm_ros.drivers.calibration import SENSORS, Calibration, load_calibration
+from hosm_ros.drivers.safety import (APPLIED, REJECTED, RETRACTED, CommandPublishers, CommandWatchdog,
+                                     command_verdict, count_values, percentile_values)
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
+from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
                                      apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "hardware_driver"
-SAFE_COMMAND = (0.0, 0.0)  # V: valves centred (closed), the air is held
 POLL_MAX = 0.05  # s, longest wait of the sample loop on the board (how soon it sees a stop)
 SAMPLE_SILENCE = 0.1  # s, no board sample for this long (after the first) is logged
 CLOCK_SKEW_LIMIT = 0.1  # s, |reception - board stamp| beyond this is logged
@@ -89,6 +125,7 @@ JOIN_TIMEOUT = 2.0  # s, wait for the sample thread at exit
 # long for the other to yield the interpreter (Python's default is 5 ms, the watchdog's
 # whole budget).
 GIL_SWITCH_INTERVAL = 2e-4
+INACTIVE = "inactive"  # the count of commands received while not active
 
 SPECS = [
     ParamSpec("backend", str, "udp", "", "I/O backend of the board (hosm_ros.drivers.backend)",
@@ -99,45 +136,39 @@ SPECS = [
     ParamSpec("local_port", int, 61101, "", "UDP port the driver receives samples on", min=1, max=65535,
               read_only=True),
     ParamSpec("calibration_file", str, "calibration_default.yaml", "", "bench calibration (sensor volts "
-              "to SI, command volts to DAC counts): a path, or a file name in hosm_ros' config/",
-              read_only=True),
+              "to SI, command volts to DAC counts): a path, or a file name in hosm_ros' config/; read at "
+              "configure", read_only=True),
     ParamSpec("command_timeout", float, 0.005, "s", "watchdog: with no command applied for longer than "
-              "this the valves get the safe command (0 V)", min=1e-4, max=10.0),
+              "this the valves get the safe command (0 V); must exceed sampling_period", min=1e-4, max=10.0,
+              dynamic=True),
     ParamSpec("sampling_period", float, 0.001, "s", "the board's sampling period T", min=1e-5, max=0.1),
-    ParamSpec("u_max", float, 10.0, "V", "commands with |u_p| or |u_n| above this are rejected",
-              min=0.1, max=100.0),
+    ParamSpec("u_max", float, 10.0, "V", "commands with |u_p| or |u_n| above this (or not finite) are "
+              "rejected, never written", min=0.1, max=100.0, dynamic=True),
     ParamSpec("realtime_priority", int, 0, "", "SCHED_FIFO priority of the node's threads (0: normal "
               "scheduling; needs root or CAP_SYS_NICE)", min=0, max=98, read_only=True),
+    AUTOSTART,
 ]
 
 
-
-
-
-class HardwareDriver(Node):
-    """The driver node; :meth:`start` opens the board and starts the sample thread."""
+class HardwareDriver(LifecycleNode):
+    """The driver node, a managed one: ``configure`` opens the board and starts the
+    sample thread, ``activate`` lets commands through (see the module docstring)."""
 
     def __init__(self, **node_options):
-        """``node_options``: passed to ``Node`` (``context``, ``parameter_overrides``, ...), for tests."""
+        """``node_options``: passed to ``LifecycleNode`` (``context``, ``parameter_overrides``, ...), for tests."""
         super().__init__(NODE_NAME, **node_options)
-        self.values = v = declare(self, SPECS)
+        self.values = v = declare(self, SPECS, on_change=self._on_change)
         if self.get_parameter("use_sim_time").value:
             raise ParameterError("use_sim_time", "must be false: the board's sample instants are on the "
                                                  "system clock")
         self.period_ns = round(v["sampling_period"] * 1e9)
         self.max_lag_ns = MAX_LAG_PERIODS * self.period_ns
-        self.timeout_ns = round(v["command_timeout"] * 1e9)
-        if not v["command_timeout"] > v["sampling_period"]:
-            raise ParameterError("command_timeout", f"must exceed sampling_period = {v['sampling_period']:g} s "
-                                                    f"(one command comes per period), got {v['command_timeout']:g} s")
-        path = config_file(v["calibration_file"])
-        try:
-            self.calibration: Calibration = load_calibration(path)
-        except ParameterError as exc:
-            raise ParameterError("calibration_file", f"{path}: {exc}") from None
-        self.safe_counts = self.calibration.safe_counts
+        self._check_command_timeout(v["command_timeout"])
         self.backend: DaqBackend = create_backend(v["backend"], daq_address=v["daq_address"],
                                                   daq_port=v["daq_port"], local_port=v["local_port"])
+        self.calibration: Calibration | None = None  # loaded at configure
+        self.safe_counts = (0, 0)
+        self._transitions = Transitions()
 
         self._lock = threading.Lock()  # board writes and the watchdog state
         self._stop = threading.Event()
@@ -147,67 +178,150 @@ class HardwareDriver(Node):
         self._published = -1  # last sample published
         self._seq_of: dict[int, int] = {}  # sample -> board seq, the last RECENT
         self._stamp_of: dict[int, int] = {}  # sample -> stamp ns
+        self._ordinal_of: dict[int, int] = {}  # sample -> samples published before it
         self._last_seq = 0  # board seq of the last sample published
         # Under the lock.
+        self._active = False  # commands are applied
         self._applied = -1  # sample answered by the command in force
-        self._applied_mono = 0  # monotonic ns when it was applied
-        self._safe = True  # the safe command is in force (from the start)
+        self._fresh = True  # no command applied since activation: no missing ones to count
+        self._output_safe = True  # the valves have the safe command (written by the driver or commanded)
+        self.watchdog = CommandWatchdog(round(v["command_timeout"] * 1e9))  # monotonic ns
         self.counts = {
             "samples": 0, "daq_gaps": 0, "overruns": 0, "out_of_range": 0, "daq_restarts": 0,
-            "applied": 0, "late": 0, "ignored": 0, "ahead": 0, "rejected": 0,
-            "timeouts": 0, "safe_writes": 0, "write_errors": 0,
+            "applied": 0, "late": 0, "missing": 0, "retracted": 0, "ignored": 0, "ahead": 0, "rejected": 0,
+            INACTIVE: 0, "safe_writes": 0, "write_errors": 0,
         }
-        # s, time without a command when the watchdog fired: shortest, longest, last
-        self.silence_min = self.silence_max = self.silence_last = math.nan
         self._rx_latency: deque[float] = deque(maxlen=STATS_KEEP)  # s, board sample instant -> reception
         self._cmd_latency: deque[float] = deque(maxlen=STATS_KEEP)  # s, state stamp -> command reception
+        self._window_rx: list[float] = []  # the same two, since the last diagnostics report
+        self._window_cmd: list[float] = []
         self._state = ActuatorState()
         self._loop_log = LoopLogger(self.get_logger(), LOG_PERIOD)
         self._hot: HotSubscriptions | None = None  # waits on the command subscription alone
 
         log = self.get_logger()
         log.info(f"parameters: {format_values(v, SPECS)}")
-        cal = self.calibration
-        ranges = ", ".join(f"{ch.name} [{ch.si_range[0]:.6g}, {ch.si_range[1]:.6g}] {ch.unit}"
-                           for ch in cal.sensors)
-        log.info(f"calibration {path} ({cal.description or 'no description'}): {ranges}; valves "
-                 f"{cal.u_p.bits}-bit +-{cal.u_p.full_scale:g} V; safe command counts {self.safe_counts}")
-        log.info(f"watchdog: safe command (0 V) after {v['command_timeout'] * 1e3:g} ms without a command")
-        if v["u_max"] > min(cal.u_p.full_scale, cal.u_n.full_scale):
-            log.warn(f"u_max = {v['u_max']:g} V exceeds the DAC full scale; larger commands are clamped")
         for name in unknown_overrides(self, SPECS):
             log.warn(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
 
-        # Endpoints last: once they are in the graph, the node is ready.
+        # Endpoints last: once they are in the graph, the node is ready. The state
+        # publisher is an ordinary one: states go out while inactive too.
         self.state_pub = self.create_publisher(ActuatorState, "actuator/state", qos.STATE)
         self.command_sub = self.create_subscription(
             ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
+        self.command_pubs = CommandPublishers(self, self.command_sub.topic_name)
+        self._window = Window()
+        self._reported = time.monotonic()
+        self.diagnostics = Diagnostics(self, "loop", self._report, hardware_id=self.backend.describe())
 
     def _warn(self, key: str, text) -> None:
         """A warning from the 1 kHz loop: at most one per LOG_PERIOD s and key, cheaply
         (``text`` may be a callable: a suppressed message is not even formatted)."""
         self._loop_log.warn(key, text)
 
+    # -- parameters ------------------------------------------------------------------
+    def _check_command_timeout(self, value: float) -> None:
+        period = self.values["sampling_period"]
+        if not value > period:
+            raise ParameterError("command_timeout", f"must exceed sampling_period = {period:g} s "
+                                                    f"(one command comes per period), got {value:g} s")
+
+    def _on_change(self, changes: dict) -> None:
+        """Run-time changes (``set_parameters``): ``command_timeout``, ``u_max``."""
+        if "command_timeout" in changes:
+            self._check_command_timeout(changes["command_timeout"])
+            with self._lock:
+                self.watchdog.timeout_ns = round(changes["command_timeout"] * 1e9)
+        self.get_logger().info(f"set at run time: {format_values(changes, SPECS)}")
+
     # -- life cycle ------------------------------------------------------------------
-    def start(self) -> None:
-        """Open the board, write the safe command, start the sample thread."""
+    def _transition(self, step):
+        """Run ``step`` as a transition callback; a failure is logged unless autostart
+        raises it (main() logs it then, and exits 2)."""
+        result = self._transitions.run(step)
+        if self._transitions.error is not None and not self.values[AUTOSTART.name]:
+            self.get_logger().error(f"transition failed: {self._transitions.error}")
+        return result
+
+    def on_configure(self, state):
+        return self._transition(self._configure)
+
+    def on_activate(self, state):
+        return self._transition(self._activate)
+
+    def on_deactivate(self, state):
+        return self._transition(self._deactivate)
+
+    def on_cleanup(self, state):
+        return self._transition(self._close_board)
+
+    def on_shutdown(self, state):
+        return self._transition(self._close_board)
+
+    def on_error(self, state):
+        return self._transition(self._close_board)
+
+    def _configure(self) -> None:
+        """Load the calibration, open the board, write the safe command, start the sample thread."""
+        v = self.values
+        path = config_file(v["calibration_file"])
+        try:
+            cal = load_calibration(path)
+        except ParameterError as exc:
+            raise ParameterError("calibration_file", f"{path}: {exc}") from None
+        log = self.get_logger()
+        ranges = ", ".join(f"{ch.name} [{ch.si_range[0]:.6g}, {ch.si_range[1]:.6g}] {ch.unit}"
+                           for ch in cal.sensors)
+        log.info(f"calibration {path} ({cal.description or 'no description'}): {ranges}; valves "
+                 f"{cal.u_p.bits}-bit +-{cal.u_p.full_scale:g} V; safe command counts {cal.safe_counts}")
+        if v["u_max"] > min(cal.u_p.full_scale, cal.u_n.full_scale):
+            log.warn(f"u_max = {v['u_max']:g} V exceeds the DAC full scale; larger commands are clamped")
+        self.calibration, self.safe_counts = cal, cal.safe_counts
         self.backend.open()
         self._opened = True
         with self._lock:
-            self._write_safe(0)
-        self.get_logger().info(f"board open ({self.backend.describe()}); waiting for samples")
+            self._write_safe(self._last_seq)
+            self.watchdog.hold()
+        log.info(f"board open ({self.backend.describe()}); waiting for samples; inactive: commands ignored")
+        self._stop.clear()
         self._thread = threading.Thread(target=self._sample_loop, name="hardware_driver_samples", daemon=True)
         self._thread.start()
 
+    def _activate(self) -> None:
+        with self._lock:
+            self._active, self._fresh = True, True
+        self.get_logger().info(f"active: commands applied; watchdog: safe command (0 V) after "
+                               f"{self.watchdog.timeout_ns * 1e-6:g} ms without a command")
+
+    def _deactivate(self) -> None:
+        with self._lock:
+            self._active = False
+            self._write_safe(self._last_seq)
+            self.watchdog.hold()
+        self.get_logger().info("inactive: safe command written; commands ignored")
+
+    def _close_board(self) -> None:
+        """Stop the sample thread, write the safe command, close the board (if open)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(JOIN_TIMEOUT)
+            self._thread = None
+        with self._lock:
+            self._active = False
+            if self._opened:
+                self._write_safe(self._last_seq)
+                self.watchdog.hold()
+                self.backend.close()
+                self._opened = False
+
     def run(self, executor) -> None:
-        """Start, then serve the command subscription until shutdown: waited on alone
-        (see :mod:`hosm_ros.nodes.spinning`), the rest (parameter services) by ``executor``."""
-        self.start()
+        """Configure and activate (``autostart``), then serve the command subscription
+        until shutdown: waited on alone (see :mod:`hosm_ros.nodes.spinning`), the rest
+        (parameter and lifecycle services, diagnostics) by ``executor``."""
+        autostart(self, self._transitions)
         freeze_startup_objects()
         self._hot = HotSubscriptions(self, [self.command_sub], executor)
-        priority = self.values["realtime_priority"]
-        if priority:
-            apply_realtime_priority(self, priority)
+        apply_realtime_priority(self, self.values["realtime_priority"])
         self._hot.spin()
 
     def destroy_node(self):
@@ -216,16 +330,8 @@ class HardwareDriver(Node):
         return super().destroy_node()
 
     def close(self) -> None:
-        """Stop the sample thread, write the safe command, close the board."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(JOIN_TIMEOUT)
-        if self._opened:
-            with self._lock:
-                self._write_safe(self._last_seq)
-                self._safe = True
-            self.backend.close()
-            self._opened = False
+        """At exit: stop the sample thread, write the safe command, close the board."""
+        self._close_board()
 
     # -- board writes (under the lock) -------------------------------------------------
     def _write(self, command: RawCommand) -> None:
@@ -234,68 +340,70 @@ class HardwareDriver(Node):
 
     def _write_safe(self, seq: int) -> None:
         self._write(RawCommand(seq, self.safe_counts, FLAG_SAFE))
+        self._output_safe = True
         self.counts["safe_writes"] += 1
 
     # -- commands (executor thread) ------------------------------------------------------
+    def _published_between(self, a: int, b: int) -> int:
+        """Samples published strictly between samples ``a`` and ``b`` (the board's gaps are not)."""
+        lo, hi = self._ordinal_of.get(a), self._ordinal_of.get(b)
+        return max(hi - lo - 1 if lo is not None and hi is not None else b - a - 1, 0)
+
     def _on_command(self, msg: ValveCommand, info) -> None:
         c = self.counts
         u_max = self.values["u_max"]
-        if not (math.isfinite(msg.u_p) and math.isfinite(msg.u_n)) or abs(msg.u_p) > u_max \
-                or abs(msg.u_n) > u_max:
-            c["rejected"] += 1
+        published = self._published
+        with self._lock:
+            if not self._active:
+                c[INACTIVE] += 1
+                return
+            verdict = command_verdict(msg.sample, msg.u_p, msg.u_n, in_force=self._applied, published=published,
+                                      u_max=u_max, safe_now=self._output_safe)
+            if verdict == APPLIED or verdict == RETRACTED:
+                seq = self._seq_of.get(msg.sample, self._last_seq - (published - msg.sample))
+                self._write(RawCommand(seq, self.calibration.command_to_counts(msg.u_p, msg.u_n)))
+                silence = self.watchdog.command(time.monotonic_ns())  # under the lock: the watchdog's clock
+                self._output_safe = msg.u_p == 0.0 and msg.u_n == 0.0
+                if verdict == APPLIED:
+                    if not self._fresh:
+                        c["missing"] += self._published_between(self._applied, msg.sample)
+                    self._applied, self._fresh = msg.sample, False
+        c[verdict] += 1
+        if verdict == REJECTED:
             self._warn("rejected", lambda: f"command for sample {msg.sample} rejected: u_p = {msg.u_p!r} V, "
                                            f"u_n = {msg.u_n!r} V (finite, within +-{u_max:g} V expected)")
+        if verdict != APPLIED:
             return
-        published = self._published
-        if msg.sample > published:
-            c["ahead"] += 1  # answers a sample not published yet
-            return
-        seq = self._seq_of.get(msg.sample, self._last_seq - (published - msg.sample))
-        counts = self.calibration.command_to_counts(msg.u_p, msg.u_n)
-        with self._lock:
-            if msg.sample <= self._applied:
-                c["ignored"] += 1  # not newer than the command in force
-                return
-            self._write(RawCommand(seq, counts))
-            now = time.monotonic_ns()  # taken under the lock: the watchdog compares with it
-            was_safe = self._safe
-            silence = now - self._applied_mono
-            self._applied, self._applied_mono, self._safe = msg.sample, now, False
-        c["applied"] += 1
         stamp = self._stamp_of.get(msg.sample)
         received = info["received_timestamp"] or time.time_ns()
         if stamp is not None:
-            self._cmd_latency.append((received - stamp) * 1e-9)
+            latency = (received - stamp) * 1e-9
+            self._cmd_latency.append(latency)
+            self._window_cmd.append(latency)
             if received > stamp + self.period_ns:
                 c["late"] += 1
-        if was_safe and c["timeouts"]:
+        if silence is not None:
             self._loop_log.info("resumed", lambda: f"commands resumed (sample {msg.sample}) after "
-                                                   f"{silence * 1e-6:.1f} ms")
+                                                   f"{silence * 1e3:.1f} ms")
 
     # -- samples (sample thread) ---------------------------------------------------------
     def _watchdog(self) -> None:
         """Write the safe command if the command in force is older than ``command_timeout``."""
         with self._lock:
-            now = time.monotonic_ns()  # under the lock, as the command callback's
-            silence = now - self._applied_mono
-            if self._safe or silence <= self.timeout_ns:
+            silence = self.watchdog.expired(time.monotonic_ns())  # under the lock, as the callback's
+            if silence is None:
                 return
             self._write_safe(self._last_seq)
-            self._safe = True
-            self.counts["timeouts"] += 1
-            seconds = silence * 1e-9
-            self.silence_last = seconds
-            self.silence_min = seconds if not self.silence_min <= seconds else self.silence_min
-            self.silence_max = seconds if not self.silence_max >= seconds else self.silence_max
         applied = self._applied
-        self._warn("timeout", lambda: f"no command for {silence * 1e-6:.2f} ms (last applied answered sample "
+        self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied answered sample "
                                       f"{applied}): safe command written")
 
     def _next_wait(self) -> float:
         """s to wait on the board: until the watchdog's deadline, at most POLL_MAX."""
-        if self._safe:
+        deadline = self.watchdog.deadline()
+        if deadline is None:
             return POLL_MAX
-        left = (self._applied_mono + self.timeout_ns - time.monotonic_ns()) * 1e-9
+        left = (deadline - time.monotonic_ns()) * 1e-9
         return min(max(left, 0.0), POLL_MAX) + 1e-5  # just past the deadline
 
     def _sample_loop(self) -> None:
@@ -323,17 +431,18 @@ class HardwareDriver(Node):
                     else:
                         self._publish(raw, dropped)
                         dropped = 0
-                        if self._safe:
+                        if self.watchdog.safe:
                             with self._lock:
-                                if self._safe:
+                                if self.watchdog.safe:
                                     self._write_safe(raw.seq)
                     raw = newer
         except Exception as exc:  # noqa: BLE001 - a dead sample thread must not go unnoticed
             if not self._stop.is_set() and rclpy.ok(context=self.context):
                 log.fatal(f"sample thread failed: {exc!r}; writing the safe command")
                 with self._lock:
+                    self._active = False
                     self._write_safe(self._last_seq)
-                    self._safe = True
+                    self.watchdog.hold()
                 raise
 
     def _publish(self, raw: RawSample, dropped: int = 0) -> None:
@@ -362,6 +471,7 @@ class HardwareDriver(Node):
                                              f"{expected * 1e-6:.3f} ms (sampling_period)")
         skew = raw.received_ns - raw.t_ns
         self._rx_latency.append(skew * 1e-9)
+        self._window_rx.append(skew * 1e-9)
         if abs(skew) > CLOCK_SKEW_LIMIT * 1e9:
             self._warn("skew", lambda: f"board stamp {skew * 1e-9:+.3f} s from reception: is the board's clock "
                                        "synchronized to this one?")
@@ -377,27 +487,62 @@ class HardwareDriver(Node):
                                         f"(volts {raw.volts}); published as NaN")
         self._seq_of[sample] = raw.seq
         self._stamp_of[sample] = raw.t_ns
-        self._seq_of.pop(sample - RECENT, None)
-        self._stamp_of.pop(sample - RECENT, None)
+        self._ordinal_of[sample] = c["samples"]
+        for recent in (self._seq_of, self._stamp_of, self._ordinal_of):
+            recent.pop(sample - RECENT, None)
         self._last_seq = raw.seq
         self._published = sample
         self.state_pub.publish(s)
         c["samples"] += 1
 
-    # -- summary ---------------------------------------------------------------------------
+    # -- diagnostics and summary -----------------------------------------------------------
+    def _report(self) -> Report:
+        """/diagnostics: ERROR while the watchdog holds the safe state, with no board
+        sample in the last second (configured) or with more than one publisher on
+        /actuator/command; WARN on a trip, rejected, early, late or missing commands,
+        overruns, board gaps or out-of-range readings in the last second, or commands
+        arriving while not active; OK otherwise."""
+        now = time.monotonic()
+        elapsed, self._reported = max(now - self._reported, 1e-9), now
+        c, wd = self.counts, self.watchdog
+        totals = {**c, "watchdog_trips": wd.trips}
+        d = self._window.delta(totals)
+        rx, self._window_rx = self._window_rx, []
+        cmd, self._window_cmd = self._window_cmd, []
+        publishers = self.command_pubs.check()
+        lifecycle = state_label(self)
+        values = {"lifecycle_state": lifecycle, "rate_hz": d["samples"] / elapsed,
+                  **count_values(totals, d, ("samples", "applied", "late", "missing", "rejected", "ahead",
+                                             "ignored", "retracted", INACTIVE, "watchdog_trips", "overruns",
+                                             "daq_gaps", "out_of_range")),
+                  **percentile_values("command_latency", cmd), **percentile_values("board_latency", rx),
+                  "safe_now": self._output_safe, "watchdog_tripped": wd.tripped,
+                  "command_timeout_ms": wd.timeout_ns * 1e-6, "last_trip_silence_ms": wd.silence_last * 1e3,
+                  "in_force_sample": self._applied, "command_publishers": ", ".join(publishers) or "none"}
+        if self.command_pubs.foreign:
+            return Report(ERROR, f"{len(publishers)} publishers on {self.command_pubs.topic}: "
+                                 f"{', '.join(publishers)}", values)
+        if wd.tripped:
+            return Report(ERROR, f"safe state: no command since sample {self._applied} (watchdog, "
+                                 f"{wd.timeout_ns * 1e-6:g} ms)", values)
+        if self._opened and not d["samples"]:
+            return Report(ERROR, f"{lifecycle}: no sample from the board in the last {elapsed:.1f} s", values)
+        warn = [f"{d[name]} {text}" for name, text in (
+            ("watchdog_trips", "watchdog trips"), ("rejected", "rejected"), ("ahead", "ahead"), ("late", "late"),
+            ("missing", "missing"), ("overruns", "overruns"), ("daq_gaps", "board gaps"),
+            ("out_of_range", "out-of-range readings"), (INACTIVE, "commands while not active")) if d[name]]
+        if warn:
+            return Report(WARN, f"{lifecycle}; last second: {', '.join(warn)}", values)
+        return Report(OK, lifecycle, values)
+
     def summary(self) -> str:
         c = self.counts
-        if c["timeouts"]:
-            silences = (f"min {self.silence_min * 1e3:.2f} / max {self.silence_max * 1e3:.2f} / last "
-                        f"{self.silence_last * 1e3:.2f} ms")
-        else:
-            silences = "-"
         transport = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in self.backend.counters().items())
         return (f"summary: {c['samples']} samples published (board gaps {c['daq_gaps']}, overruns "
                 f"{c['overruns']}, out of range {c['out_of_range']}, board restarts {c['daq_restarts']}); "
-                f"commands applied {c['applied']} (late {c['late']}), ignored {c['ignored']}, ahead {c['ahead']}, "
-                f"rejected {c['rejected']}; watchdog timeouts "
-                f"{c['timeouts']} (silence before each: {silences}), safe writes {c['safe_writes']}; "
+                f"commands applied {c['applied']} (late {c['late']}), missing {c['missing']}, retracted "
+                f"{c['retracted']}, ignored {c['ignored']}, ahead {c['ahead']}, rejected {c['rejected']}, while "
+                f"inactive {c[INACTIVE]}; {self.watchdog.describe()}, safe writes {c['safe_writes']}; "
                 f"board-to-driver latency {format_percentiles(self._rx_latency)}; state-to-command latency "
                 f"{format_percentiles(self._cmd_latency)}; {transport}, write errors {c['write_errors']}")
 

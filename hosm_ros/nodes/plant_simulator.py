@@ -16,7 +16,9 @@ Timing (parameter ``timing``)
         samples are t_k = k T from sim time 0, the instants of
         :func:`hosm_ros.core.closedloop.simulate`, so a lock-step graph reproduces
         ``hosm-sim`` exactly. A command that does not come in time is counted
-        missing and the previous one is held. While it waits, ``/clock`` is
+        missing and the plant gets the safe command (0 V, valves centred) for that
+        period, not the previous command: the driver side's rule when commands stop
+        (the next answer applies again). While it waits, ``/clock`` is
         published again (same time) every ``CLOCK_REPEAT`` s: a node whose
         ``/clock`` subscription matched after the tick (the reference, which
         publishes ahead on each tick) would otherwise wait for ever.
@@ -26,14 +28,39 @@ Timing (parameter ``timing``)
         period is integrated in ``substeps`` RK4 steps, and a command applies from
         the first substep that starts after it arrived (``received_timestamp``):
         typically 0.4-0.6 ms after the state it answers, as on a bench. The last
-        command is held otherwise. Commands are counted answered in period
-        (arrived before t_k + T), late, or missing; commands for samples older
-        than the one applied are ignored. A sample due more than
+        command is held otherwise, for at most ``command_timeout`` from its
+        arrival: from the first substep that starts later, the plant gets the
+        safe command (0 V), counted with the silence before it (the watchdog of
+        ``hardware_driver``), until a valid command answering a newer sample
+        arrives. Commands applied are counted answered in period (arrived before
+        t_k + T) or late; a published sample no applied command answered is
+        missing. A sample due more than
         ``MAX_LAG_PERIODS`` periods ago (the process was descheduled) is skipped
         rather than published late: the plant integrates on, the ``sample``
         counter shows the gap. The counts and latencies are logged at the end.
         ``realtime_priority`` > 0 puts the node on ``SCHED_FIFO`` (root only):
         on a busy machine a woken normal process may wait milliseconds for a core.
+
+Commands (both timings; :mod:`hosm_ros.drivers.safety`, the rules of
+``hardware_driver`` too): a non-finite voltage or ``|u| > u_max`` is rejected
+and counted, never applied (``/plant/truth`` ``u_p_applied``/``u_n_applied``
+show what the plant got); a command answering a sample not published yet is
+``ahead``, one not newer than the command in force ``ignored``, except a second
+answer to the same sample that is the safe command, which is applied
+(``retracted``: the controller taking its answer back when it faults).
+
+Diagnostics: ``/diagnostics`` once a second of wall time, status
+``plant_simulator: loop``, from a steady-clock timer that the loop's waits serve
+(:mod:`hosm_ros.nodes.spinning`), in both timings: rate, counts of the last
+second and in all, latency, watchdog, the publishers on ``/actuator/command``.
+ERROR while the watchdog holds the safe state or with more than one publisher
+on ``/actuator/command``; WARN after a trip, a rejected, early, late or
+missing command or a skipped sample in the last second.
+
+The simulator is a plain node, not a managed one: it is the bench (plant, board
+and driver in one), which has no lifecycle, and it starts at once so that
+``hosm-bringup`` and the lock-step graph stay as they are; ``hardware_driver`` is
+the managed driver.
 
 Both wait, before sample 0, until ``/actuator/state`` has ``wait_for_subscribers``
 matched subscriptions and ``/actuator/command`` a publisher (0: no wait), then
@@ -47,6 +74,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from bisect import bisect_left, bisect_right
 from dataclasses import replace
 
 from hosm_ros_msgs.msg import ActuatorState, PlantTruth, ValveCommand
@@ -57,6 +85,9 @@ from rosgraph_msgs.msg import Clock
 from hosm_ros import qos
 from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
+from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window
+from hosm_ros.drivers.safety import (APPLIED, RETRACTED, SAFE_COMMAND, CommandPublishers, CommandWatchdog,
+                                     command_valid, command_verdict, count_values, percentile_values)
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
                                      apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
@@ -78,9 +109,13 @@ SPECS = [
     ParamSpec("duration", float, 0.0, "s", "simulated time after which the node exits with status 0 "
               "(0: run until stopped)", min=0.0, max=1e6),
     ParamSpec("lockstep_timeout", float, 2.0, "s", "lockstep: wall time to wait for the command "
-              "answering a sample before holding the last one (counted missing)", min=1e-3, max=3600.0),
-    ParamSpec("command_timeout", float, 0.005, "s", "realtime: no new command for longer than this "
-              "is logged (the last one is held)", min=0.0, max=10.0),
+              "answering a sample before applying the safe command (0 V) for that period (counted missing)",
+              min=1e-3, max=3600.0),
+    ParamSpec("command_timeout", float, 0.005, "s", "realtime: with no new command for longer than this "
+              "the plant gets the safe command (0 V); must exceed sampling_period", min=1e-4, max=10.0,
+              dynamic=True),
+    ParamSpec("u_max", float, 10.0, "V", "commands with |u_p| or |u_n| above this (or not finite) are "
+              "rejected, never applied", min=0.1, max=100.0),
     ParamSpec("wait_for_subscribers", int, 1, "", "subscriptions /actuator/state needs before sample 0 "
               "(plus a /actuator/command publisher); 0 starts at once", min=0, max=100),
     ParamSpec("graph_timeout", float, 0.0, "s", "give up (exit 1) if the graph is not connected "
@@ -134,7 +169,7 @@ class PlantSimulator(Node):
     def __init__(self, **node_options):
         """``node_options``: passed to ``Node`` (``context``, ``parameter_overrides``, ...), for tests."""
         super().__init__(NODE_NAME, **node_options)
-        self.values = declare(self, SPECS)
+        self.values = declare(self, SPECS, on_change=self._on_change)
         v = self.values
         self.params = PlantParams(**{name: v[name] for name in _PLANT_FIELDS})  # validates, names the culprit
         self.timing = v["timing"]
@@ -143,6 +178,8 @@ class PlantSimulator(Node):
             raise ParameterError("sampling_period",
                                  f"must be a whole number of ns, got {self.params.sampling_period!r} s")
         self.samples = round(v["duration"] / self.params.sampling_period) + 1 if v["duration"] > 0 else None
+        if self.timing == "realtime":
+            self._check_command_timeout(v["command_timeout"])
 
         self.get_logger().info(f"parameters: {format_values(v, SPECS)}")
         for name in unknown_overrides(self, SPECS):
@@ -156,6 +193,7 @@ class PlantSimulator(Node):
         self.command_sub = self.create_subscription(
             ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
         self._hot: HotSubscriptions | None = None  # waits on the command subscription alone
+        self.command_pubs = CommandPublishers(self, self.command_sub.topic_name)
 
         self._state = ActuatorState()
         self._truth = PlantTruth()
@@ -166,15 +204,39 @@ class PlantSimulator(Node):
         # Real time: commands received, (received_ns, sample, u_p, u_n), in arrival order.
         self._inbox: list[tuple[int, int, float, float]] = []
         self._published = -1  # last sample published
-        self.counts = {"answered": 0, "late": 0, "missing": 0, "ignored": 0, "invalid": 0, "skipped": 0,
-                       "clock_repeats": 0}
+        self._skipped: list[int] = []  # samples skipped (not published), ascending
+        self._in_force = -1  # sample answered by the command in force (real time)
+        self._u = SAFE_COMMAND  # V, what the plant gets
+        # ns on the system clock (reception stamps, substep instants); real time only
+        self.watchdog = CommandWatchdog(round(v["command_timeout"] * 1e9))
+        # "missing": published samples that no applied command answered (counted when a newer
+        # sample's command is applied; those after the last one, in the summary)
+        self.counts = {"answered": 0, "late": 0, "missing": 0, "ignored": 0, "ahead": 0, "rejected": 0,
+                       "retracted": 0, "skipped": 0, "clock_repeats": 0}
         self._latency: list[float] = []  # s, command arrival - sample instant (real time)
+        self._window_latency: list[float] = []  # the same, since the last diagnostics report
         self._lateness: list[float] = []  # s, state publication - sample instant (real time)
         self._loop_log = LoopLogger(self.get_logger(), LOG_PERIOD)
         self._progress_log = LoopLogger(self.get_logger(), 0.0)  # paced by progress_period
         self._steps = 0  # samples published so far
         self._wall_start = time.monotonic()
         self._wall_end: float | None = None
+        self._window = Window()
+        self._reported = time.monotonic()
+        self.diagnostics = Diagnostics(self, "loop", self._report, hardware_id="simulated bench")
+
+    def _check_command_timeout(self, value: float) -> None:
+        if not value > self.params.sampling_period:
+            raise ParameterError("command_timeout", f"must exceed sampling_period = {self.params.sampling_period:g} "
+                                                    f"s (one command comes per period), got {value:g} s")
+
+    def _on_change(self, changes: dict) -> None:
+        """Run-time parameter changes (``set_parameters``): ``command_timeout`` only."""
+        value = changes["command_timeout"]
+        if self.timing == "realtime":
+            self._check_command_timeout(value)
+        self.watchdog.timeout_ns = round(value * 1e9)
+        self.get_logger().info(f"command_timeout set to {value:g} s")
 
     def _warn(self, key: str, text) -> None:
         """A warning from the 1 kHz loop: at most one per LOG_PERIOD s and key, cheaply
@@ -183,8 +245,14 @@ class PlantSimulator(Node):
 
     # -- callbacks -------------------------------------------------------------------
     def _on_command(self, msg: ValveCommand, info=None) -> None:
-        if not (math.isfinite(msg.u_p) and math.isfinite(msg.u_n)):
-            self.counts["invalid"] += 1
+        u_max = self.values["u_max"]
+        if not command_valid(msg.u_p, msg.u_n, u_max):
+            self.counts["rejected"] += 1
+            self._warn("rejected", lambda: f"command for sample {msg.sample} rejected: u_p = {msg.u_p!r} V, "
+                                           f"u_n = {msg.u_n!r} V (finite, within +-{u_max:g} V expected)")
+            return
+        if msg.sample > self._published:
+            self.counts["ahead"] += 1  # answers a sample not published yet
             return
         if self.timing == "lockstep":
             if msg.sample == self._expected and self._answer is None:
@@ -193,9 +261,6 @@ class PlantSimulator(Node):
                 self.counts["ignored"] += 1
             return
         received = (info or {}).get("received_timestamp") or time.time_ns()
-        if msg.sample > self._published:
-            self.counts["invalid"] += 1  # answers a sample not published yet
-            return
         self._inbox.append((received, msg.sample, msg.u_p, msg.u_n))
 
     def _wait(self, timeout_ns: float) -> None:
@@ -291,7 +356,6 @@ class PlantSimulator(Node):
     def _run_lockstep(self, executor) -> None:
         plant = Plant(self.params)
         timeout = self.values["lockstep_timeout"]
-        u = (0.0, 0.0)
         self._wall_start = start = time.monotonic()
         last = [start]
         k = 0
@@ -307,7 +371,7 @@ class PlantSimulator(Node):
                 if left <= 0.0:
                     self.counts["missing"] += 1
                     self._warn("timeout", lambda: f"no command for sample {k} within {timeout:g} s; "
-                                                  "holding the last one")
+                                                  "safe command (0 V) for this period")
                     break
                 if now >= repeat:
                     # A subscription matched after this tick went out never got it (volatile),
@@ -318,13 +382,46 @@ class PlantSimulator(Node):
                     repeat = now + CLOCK_REPEAT
                 self._wait(min(left, repeat - now) * 1e9)
             if self._answer is not None:
-                u = self._answer
+                self._u = self._answer
                 self.counts["answered"] += 1
+            else:
+                self._u = SAFE_COMMAND
             k += 1
             self._steps = k
             self._progress(k, start, last)
             if self.samples is None or k < self.samples:
-                plant.step(*u)
+                plant.step(*self._u)
+
+    def _published_between(self, a: int, b: int) -> int:
+        """Samples published strictly between samples ``a`` and ``b`` (the skipped ones are not)."""
+        if b - a <= 1:
+            return 0
+        sk = self._skipped
+        return b - a - 1 - (bisect_left(sk, b) - bisect_right(sk, a))
+
+    def _take(self, received: int, sample: int, u_p: float, u_n: float, t0: int) -> None:
+        """Real time: one command from the inbox, in arrival order, at its substep."""
+        c = self.counts
+        verdict = command_verdict(sample, u_p, u_n, in_force=self._in_force, published=self._published,
+                                  u_max=self.values["u_max"], safe_now=self._u == SAFE_COMMAND)
+        if verdict == APPLIED:
+            T = self.period_ns
+            latency = (received - (t0 + sample * T)) * 1e-9
+            self._latency.append(latency)
+            self._window_latency.append(latency)
+            c["answered" if received <= t0 + (sample + 1) * T else "late"] += 1
+            c["missing"] += self._published_between(self._in_force, sample)
+            self._u, self._in_force = (u_p, u_n), sample
+            silence = self.watchdog.command(received)
+            if silence is not None:
+                self._loop_log.info("resumed", lambda: f"commands resumed (sample {sample}) after "
+                                                       f"{silence * 1e3:.1f} ms")
+        elif verdict == RETRACTED:
+            self._u = SAFE_COMMAND
+            c["retracted"] += 1
+            self.watchdog.command(received)
+        else:
+            c[verdict] += 1  # ignored
 
     def _run_realtime(self, executor) -> None:
         p = self.params
@@ -334,11 +431,7 @@ class PlantSimulator(Node):
         plant = Plant(replace(p, sampling_period=p.sampling_period / substeps, substeps=1))
         T = self.period_ns
         h = T / substeps
-        command_timeout_ns = round(self.values["command_timeout"] * 1e9)
-        u = (0.0, 0.0)
-        applied = -1  # sample answered by the command in force
-        applied_at = None  # ns, when it took effect
-        arrivals: dict[int, int] = {}  # sample -> received_ns of its first command
+        wd = self.watchdog
         t0 = (time.time_ns() // T + 1) * T  # on the T grid of the system clock, as the reference
         self._wall_start = start = time.monotonic()
         last = [start]
@@ -348,34 +441,28 @@ class PlantSimulator(Node):
                 self._wait(left)
 
         def take_commands(until_ns: float) -> None:
-            nonlocal u, applied, applied_at
             inbox = self._inbox
             while inbox and inbox[0][0] <= until_ns:
-                received, sample, u_p, u_n = inbox.pop(0)
-                if sample in arrivals:
-                    self.counts["ignored"] += 1  # a second answer to the same sample
-                    continue
-                arrivals[sample] = received
-                self._latency.append((received - (t0 + sample * T)) * 1e-9)
-                if received <= t0 + (sample + 1) * T:
-                    self.counts["answered"] += 1
-                else:
-                    self.counts["late"] += 1
-                if sample > applied:
-                    u, applied, applied_at = (u_p, u_n), sample, received
-                else:
-                    self.counts["ignored"] += 1  # older than the command in force
+                self._take(*inbox.pop(0), t0)
 
         k = 0
         while True:
             t_k = t0 + k * T
             if k > 0:
                 # Period k-1, once its last substep has begun (t_k - h): substep j,
-                # from t_{k-1} + j h, with the newest command received before then.
+                # from t_{k-1} + j h, with the newest command received before then,
+                # or the safe command if that one is older than command_timeout.
                 wait_until(t_k - int(h))
                 for j in range(substeps):
-                    take_commands(t_k - T + j * h)
-                    plant.step(*u)
+                    t_j = t_k - T + j * h
+                    take_commands(t_j)
+                    silence = wd.expired(t_j)
+                    if silence is not None:
+                        self._u = SAFE_COMMAND
+                        in_force = self._in_force
+                        self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied "
+                                                      f"answered sample {in_force}): safe command (0 V)")
+                    plant.step(*self._u)
             wait_until(t_k)
             if self.samples is not None and k >= self.samples:
                 break
@@ -383,6 +470,7 @@ class PlantSimulator(Node):
                 # Overrun: drop this sample rather than publish a burst of stale ones
                 # (the controller would answer only the newest); the plant goes on.
                 self.counts["skipped"] += 1
+                self._skipped.append(k)
                 self._warn("overrun", lambda: f"overrun: {(time.time_ns() - t_k) * 1e-6:.1f} ms late at "
                                               f"sample {k}; skipping samples to catch up")
                 k += 1
@@ -390,13 +478,45 @@ class PlantSimulator(Node):
                 continue
             self._publish(plant, k, t_k)
             self._lateness.append((time.time_ns() - t_k) * 1e-9)
-            if applied_at is not None and t_k - applied_at > command_timeout_ns:
-                self._warn("stale", lambda: f"no new command for {(t_k - applied_at) * 1e-6:.1f} ms (last "
-                                            f"answered sample {applied}); holding it")
             k += 1
             self._steps = k
             self._progress(k, start, last)
         take_commands(math.inf)
+
+    # -- diagnostics -------------------------------------------------------------------
+    def _report(self) -> Report:
+        """/diagnostics: ERROR while the watchdog holds the safe state (commands stopped)
+        or with more than one publisher on /actuator/command; WARN on a trip, a rejected,
+        early, late or missing command or a skipped sample in the last second."""
+        now = time.monotonic()
+        elapsed, self._reported = max(now - self._reported, 1e-9), now
+        c, wd = self.counts, self.watchdog
+        totals = {**c, "published": self._steps - c["skipped"], "applied": c["answered"] + c["late"],
+                  "watchdog_trips": wd.trips}
+        d = self._window.delta(totals)
+        latency, self._window_latency = self._window_latency, []
+        publishers = self.command_pubs.check()
+        values = {"timing": self.timing, "rate_hz": d["published"] / elapsed,
+                  **count_values(totals, d, ("published", "applied", "late", "missing", "rejected", "ahead",
+                                             "ignored", "retracted", "watchdog_trips", "skipped")),
+                  **percentile_values("command_latency", latency),
+                  "safe_now": self._u == SAFE_COMMAND, "watchdog_tripped": wd.tripped,
+                  "command_timeout_ms": wd.timeout_ns * 1e-6,
+                  "last_trip_silence_ms": wd.silence_last * 1e3, "in_force_sample": self._in_force,
+                  "command_publishers": ", ".join(publishers) or "none"}
+        if self.command_pubs.foreign:
+            return Report(ERROR, f"{len(publishers)} publishers on {self.command_pubs.topic}: "
+                                 f"{', '.join(publishers)}", values)
+        if wd.tripped:
+            return Report(ERROR, f"safe state: no command since sample {self._in_force} (watchdog, "
+                                 f"{wd.timeout_ns * 1e-6:g} ms)", values)
+        warn = [f"{d[name]} {text}" for name, text in (
+            ("watchdog_trips", "watchdog trips"), ("rejected", "rejected"), ("ahead", "ahead"),
+            ("late", "late"), ("missing", "missing"), ("skipped", "skipped samples")) if d[name]]
+        if warn:
+            return Report(WARN, f"last second: {', '.join(warn)}", values)
+        state = f"running ({self.timing})" if self._steps else "waiting for the graph"
+        return Report(OK, state, values)
 
     def summary(self) -> str | None:
         """The counts of the run, one line (None before sample 0)."""
@@ -409,15 +529,16 @@ class PlantSimulator(Node):
             return (
                 f"summary: {n} samples ({n * self.params.sampling_period:.3f} s simulated) in {wall:.2f} s "
                 f"wall, {n / wall:.0f} samples/s; commands answered {c['answered']}, missing {c['missing']}, "
-                f"ignored {c['ignored']}, invalid {c['invalid']}; /clock repeated {c['clock_repeats']} times")
+                f"ignored {c['ignored']}, ahead {c['ahead']}, rejected {c['rejected']}; /clock repeated "
+                f"{c['clock_repeats']} times")
         published = n - c["skipped"]
-        missing = published - c["answered"] - c["late"]
+        missing = published - c["answered"] - c["late"]  # the counted ones and those after the last command
         return (
             f"summary: {n} samples in {wall:.2f} s wall, {c['skipped']} skipped (overruns); of the {published} "
             f"published, commands answered in period {c['answered']} "
             f"({100.0 * c['answered'] / max(published, 1):.2f} %), late {c['late']}, missing {missing}, "
-            f"ignored {c['ignored']}, "
-            f"invalid {c['invalid']}; command latency {format_percentiles(self._latency)}; "
+            f"retracted {c['retracted']}, ignored {c['ignored']}, ahead {c['ahead']}, rejected {c['rejected']}; "
+            f"{self.watchdog.describe()}; command latency {format_percentiles(self._latency)}; "
             f"state publication lateness {format_percentiles(self._lateness)}")
 
 
