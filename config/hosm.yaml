@@ -50,6 +50,12 @@ controller:
     disturbance_ratio: 0.5      # |disturbance| / alpha of the holdability check (0 .. 0.999)
     realtime_priority: 0        # SCHED_FIFO priority off sim time (1 .. 98); 0 = normal scheduling
     force_table: false          # accept a table the sampled loop cannot hold (warning, no exit)
+    state_timeout: 0.005        # s, state watchdog, real time only: safe command after this silence (2 T .. 1); run-time settable
+    position_margin: 0.01       # m, a state's position may exceed the stroke -0.25 .. 0.25 m by this (0 .. 0.1); run-time settable
+    velocity_max: 3.0           # m/s, largest valid |velocity| of a state (0.01 .. 100); run-time settable
+    pressure_min: 50000.0       # Pa, absolute, smallest valid chamber pressure of a state (0 .. 1e7); run-time settable
+    pressure_max: 800000.0      # Pa, absolute, largest valid chamber pressure of a state, above pressure_min (0 .. 1e7); run-time settable
+    autostart: true             # configure + activate at start; false: unconfigured until ~/change_state
 
 reference:
   ros__parameters:

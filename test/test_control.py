@@ -184,3 +184,41 @@ def test_outputs_finite_and_within_limits(model, table, y, v, pp, pn, a, ry, rj,
     out = ctrl.update(t, Meas(y, v, pp, pn, a), Ref(position=ry, jerk=rj, pressure_p=rp))
     for u in (out.u_p, out.u_n):
         assert math.isfinite(u) and -10.0 <= u <= 10.0
+
+
+def test_switching_gains_change_from_the_next_update(model, table):
+    # Run-time tuning: after set_switching_gains the law is the one built with the new
+    # gains (same inputs, same outputs to the bit); the algorithm's memory carries on.
+    meas, ref = Meas(-0.1, 0.05, 3e5, 2.8e5), Ref(position=-0.1005, pressure_p=3.1e5)
+    for mode in ("siso", "mimo"):
+        tuned = SlidingModeController(ControllerParams(mode=mode), model, table)
+        tuned.update(0.0, meas, ref)
+        tuned.set_switching_gains(alpha=100.0, alpha_1=80.0, alpha_2=1e5)
+        fresh = SlidingModeController(ControllerParams(mode=mode, alpha=100.0, alpha_1=80.0, alpha_2=1e5),
+                                      model, table)
+        fresh.update(0.0, meas, ref)
+        assert tuned.update(T, meas, ref) == fresh.update(T, meas, ref)
+        assert tuned.params == fresh.params
+
+
+def test_switching_gains_refused_leave_the_law_as_it_was(model, table):
+    ctrl = SlidingModeController(ControllerParams(), model, table)
+    with pytest.raises(ParameterError, match="alpha_2"):
+        ctrl.set_switching_gains(alpha=1.0, alpha_2=-1.0)
+    assert ctrl.params == ControllerParams()
+    with pytest.raises(TypeError, match="u_max"):
+        ctrl.set_switching_gains(u_max=5.0)
+
+
+def test_reset_takes_no_derivative_across_the_gap(model, table):
+    # After reset the first update behaves as a fresh controller's first update at the
+    # same instant: acceleration estimate 0, step (i), whatever came before the gap.
+    meas, ref = Meas(0.01, 0.2, 3e5, 2.8e5), Ref()
+    ctrl = SlidingModeController(ControllerParams(), model, table)
+    for k in range(5):
+        ctrl.update(k * T, Meas(0.01, 0.2 + 0.1 * k, 3e5, 2.8e5), ref)
+    ctrl.reset()
+    fresh = SlidingModeController(ControllerParams(), model, table)
+    assert ctrl.update(0.05, meas, ref) == fresh.update(0.05, meas, ref)
+    after = Meas(0.01, 0.25, 3e5, 2.8e5)
+    assert ctrl.update(0.05 + T, after, ref) == fresh.update(0.05 + T, after, ref)

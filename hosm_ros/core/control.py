@@ -43,7 +43,7 @@ every :math:`\\psi > 0`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from .errors import ParameterError, check_positive
 from .gains import GainTable, check_sampling
@@ -54,6 +54,7 @@ __all__ = [
     "ControlOutput",
     "SlidingModeController",
     "ACCELERATION_SOURCES",
+    "SWITCHING_GAINS",
     "PHASE_REACHING",
     "PHASE_CONVERGING",
     "PHASE_HOLDING",
@@ -68,6 +69,9 @@ PHASE_FAULT = 3  # no valid input; the caller publishes the safe command
 
 # Where sigma_ddot's acceleration comes from.
 ACCELERATION_SOURCES = ("derivative", "filtered", "truth")
+
+# The ControllerParams fields SlidingModeController.set_switching_gains may change.
+SWITCHING_GAINS = ("alpha", "alpha_1", "alpha_2")
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,11 @@ class ControlOutput:
     sigma_2: float  # Pa
 
 
+def _position_gain(params: ControllerParams) -> float:
+    """m/s^3, the gain of the position relay: alpha (SISO, eq 32) or alpha_1 (MIMO, eq 41)."""
+    return params.alpha if params.mode == "siso" else params.alpha_1
+
+
 def _sign(x: float) -> float:
     return 1.0 if x >= 0.0 else -1.0
 
@@ -150,14 +159,40 @@ class SlidingModeController:
         self.params = params
         self.model = model
         self.table = table
-        self._alpha = params.alpha if params.mode == "siso" else params.alpha_1
+        self._alpha = _position_gain(params)
         dt = params.sampling_period
         wc = 2.0 * math.pi * params.acceleration_cutoff
         self._filter_gain = wc * dt / (1.0 + wc * dt)  # backward-Euler first-order low-pass
         self.reset()
 
+    def set_switching_gains(self, **gains: float) -> None:
+        """Change ``alpha``, ``alpha_1`` and/or ``alpha_2`` from the next :meth:`update` on.
+
+        Run-time tuning: the switching gains only scale the relay terms of eqs (32)
+        and (41), and the sampled-relay test of the table is homogeneous in them
+        (the disturbance is a fraction of alpha), so the table needs no new check
+        and the algorithm's phase and memory carry on.
+
+        Raises
+        ------
+        ParameterError
+            If a gain is not positive (the parameters are left as they were).
+        TypeError
+            If a name is not one of :data:`SWITCHING_GAINS`.
+        """
+        unknown = sorted(set(gains) - set(SWITCHING_GAINS))
+        if unknown:
+            raise TypeError(f"not switching gains: {', '.join(unknown)}")
+        self.params = p = replace(self.params, **gains)  # ControllerParams checks them
+        self._alpha = _position_gain(p)
+
     def reset(self) -> None:
-        """Back to step (i) of the algorithm, forgetting the acceleration estimate."""
+        """Back to step (i) of the algorithm, forgetting the acceleration estimate.
+
+        The caller's clock goes on (the law's time comes from the samples' stamps):
+        only the phase, t_0 and the memory of the previous sample (velocity, filter)
+        are dropped, so that no derivative is taken across a gap in the samples.
+        """
         self.phase = PHASE_REACHING
         self.t0 = 0.0
         self._last_s0 = None

@@ -8,6 +8,17 @@ For each ``hosm_ros_msgs/ActuatorState`` on ``/actuator/state`` it publishes the
 :class:`hosm_ros.core.control.SlidingModeController`: SISO, eqs (31)-(32), or
 MIMO, eqs (34)-(42), with the switching-surface gains of a table (eqs 14-22).
 
+Lifecycle (managed node, the ros2_control model)
+    Parameters are declared and checked at construction (a bad one: exit status 2,
+    whatever ``autostart``). ``configure`` loads and checks the gain table and
+    creates the command and status publishers (lifecycle publishers: nothing goes
+    out unless ACTIVE); ``activate`` resets the algorithm (step (i), law clock
+    origin at the next state answered, a new ``sample`` stream); ``deactivate``
+    publishes one safe command answering the last state received (``FAULT_INACTIVE``)
+    and stops answering; ``cleanup`` drops the publishers and the table. With
+    ``autostart`` (default) the node configures and activates itself at
+    construction, since no lifecycle manager is installed with the wheels.
+
 Reference matching
     ``hosm_ros_msgs/Reference`` samples arrive ahead of time on ``/reference``; the
     controller keeps the recent ones keyed by stamp (ns) and answers state k with
@@ -16,17 +27,51 @@ Reference matching
     reference arrives, which keeps the run deterministic (the simulator waits);
     in real time the safe command goes out at once.
 
-Safe command
-    u_P = u_N = 0 V (both valves closed: the air is held and the load stays put),
-    with status phase ``PHASE_FAULT``, whenever there is no reference, a state or
-    reference value is not finite, or the law returns a non-finite voltage. No
-    NaN ever becomes a command.
+Safe command and faults
+    u_P = u_N = 0 V (valves centred: the air is held and the load stays put), with
+    status phase ``PHASE_FAULT`` and a ``FAULT_*`` code, instead of the law's output
+    whenever the input is not usable: a state value not finite or outside its
+    bounds (position within the stroke +- ``position_margin``, |velocity| <=
+    ``velocity_max``, pressures in [``pressure_min``, ``pressure_max``]), a state
+    ``sample`` not newer than the previous one (taken as the start of a new stream:
+    the states counting up from it are valid again, so a restarted driver is
+    followed after one fault), no reference for the instant, a reference value not
+    finite, a non-finite law output. The safe command answers that state's sample.
+    No NaN and nothing beyond +-u_max ever becomes a command.
+
+State watchdog (real time only)
+    If the newest state arrived (wall clock) more than ``state_timeout`` ago, one
+    safe command answering it goes out (same sample and stamp: the driver side
+    applies a second, safe, command for the sample in force), status
+    ``FAULT_NO_STATE``. The loop's wait ends at that deadline, so the trip comes
+    within the wake-up latency of it. On sim time the wall time between states
+    means nothing (the simulator waits for each command): the watchdog is off.
+
+Recovery
+    After any fault, the first valid state restarts the three-step algorithm in
+    step (i) with the derivative and filter memory cleared (no acceleration is taken
+    across the gap); the law clock keeps the reference timing (it comes from the
+    stamps). The output is then the law's own, saturated at +-u_max.
+
+Run-time parameters
+    ``alpha``, ``alpha_1``, ``alpha_2`` (from the next sample), ``state_timeout``
+    and the state bounds may be changed with ``set_parameters``; a value out of its
+    range is refused with a reason naming the parameter and the range, and the old
+    value is kept. All others are read-only while running.
 
 Clock of the control law
     t = time since the first state answered, from the stamps, split as n T + r
     (n whole periods, r the remaining ns): on the sampling grid it is exactly
     ``n * T``, the instant ``hosm-sim`` gives the law, so a lock-step graph
     reproduces the off-line loop to the last bit.
+
+``/diagnostics`` (once a second, ``"controller: loop"``)
+    ERROR while faulted (the watchdog tripped and no valid state came since, or the
+    last state or its reference was unusable) or while another node publishes on
+    ``/actuator/command`` (named); WARN if the last second had safe commands,
+    missed state samples or faults that recovered; OK otherwise, including
+    *unconfigured* and *inactive*: a state a manager chose, not a fault (the driver
+    side reports its own safe state), said in the message.
 """
 
 from __future__ import annotations
@@ -35,17 +80,28 @@ import math
 import sys
 import time
 from bisect import bisect_left, insort
+from dataclasses import replace
 
 from hosm_ros_msgs.msg import ActuatorState, ControllerStatus, Reference, ValveCommand
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode
 
 from hosm_ros import qos
-from hosm_ros.core.control import PHASE_FAULT, ControllerParams, SlidingModeController
+from hosm_ros.core.control import PHASE_FAULT, SWITCHING_GAINS, ControllerParams, SlidingModeController
 from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.gains import load_gain_table
 from hosm_ros.core.nominal import fit_nominal_model
 from hosm_ros.core.plant import PlantParams
-from hosm_ros.nodes.spinning import HotSubscriptions, LoopLogger, apply_realtime_priority, run_node
+from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN
+from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window, worst
+from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
+from hosm_ros.nodes.spinning import (
+    SERVICE_PERIOD,
+    HotSubscriptions,
+    LoopLogger,
+    apply_realtime_priority,
+    freeze_startup_objects,
+    run_node,
+)
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
@@ -53,7 +109,21 @@ NODE_NAME = "controller"
 MODES = {"siso": ControllerStatus.MODE_SISO, "mimo": ControllerStatus.MODE_MIMO}
 REFERENCE_KEEP = 1000  # reference samples kept at most (the look-ahead is ~50)
 LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
-SAFE_COMMAND = (0.0, 0.0)  # V: both valves closed
+SAFE_COMMAND = (0.0, 0.0)  # V: both valves centred
+COMMAND_TOPIC = "actuator/command"
+MIN_TIMEOUT_PERIODS = 2  # state_timeout >= this many sampling periods
+SERVICE_PERIOD_NS = round(SERVICE_PERIOD * 1e9)
+
+# ControllerStatus.FAULT_* -> the counter (and diagnostics key) of each kind.
+FAULT_NAMES = {
+    ControllerStatus.FAULT_NO_STATE: "no_state",
+    ControllerStatus.FAULT_INVALID_STATE: "invalid_state",
+    ControllerStatus.FAULT_SAMPLE_ORDER: "sample_order",
+    ControllerStatus.FAULT_NO_REFERENCE: "no_reference",
+    ControllerStatus.FAULT_INVALID_REFERENCE: "invalid_reference",
+    ControllerStatus.FAULT_INVALID_OUTPUT: "invalid_output",
+    ControllerStatus.FAULT_INACTIVE: "inactive",
+}
 
 _D = ControllerParams()
 SPECS = [
@@ -62,11 +132,12 @@ SPECS = [
               choices=tuple(MODES)),
     ParamSpec("gains_file", str, "gains_default.csv", "", "switching-surface gain table (eqs 14-22): "
               "a path, or a file name in hosm_ros' config/ (gains_default.csv, gains_paper.csv)"),
-    ParamSpec("alpha", float, _D.alpha, "m/s^3", "SISO switching gain, eq (32)", min=1e-6, max=1e9),
+    ParamSpec("alpha", float, _D.alpha, "m/s^3", "SISO switching gain, eq (32)", min=1e-6, max=1e9,
+              dynamic=True),
     ParamSpec("alpha_1", float, _D.alpha_1, "m/s^3", "MIMO position switching gain, eq (41)",
-              min=1e-6, max=1e9),
+              min=1e-6, max=1e9, dynamic=True),
     ParamSpec("alpha_2", float, _D.alpha_2, "Pa/s", "MIMO pressure switching gain, eq (41)",
-              min=1e-6, max=1e12),
+              min=1e-6, max=1e12, dynamic=True),
     ParamSpec("sampling_period", float, _D.sampling_period, "s", "control period T the gain table "
               "is checked against", min=1e-5, max=0.1),
     ParamSpec("u_max", float, _D.u_max, "V", "input limit, +-u_max", min=0.1, max=100.0),
@@ -81,9 +152,23 @@ SPECS = [
               "sim time (0: normal scheduling; needs root or CAP_SYS_NICE)", min=0, max=98, read_only=True),
     ParamSpec("force_table", bool, _D.force_table, "", "accept a gain table the sampled loop cannot "
               "hold at sampling_period (logs a warning instead of exiting)"),
+    ParamSpec("state_timeout", float, 0.005, "s", "state watchdog (real time only): no state for this "
+              "long -> safe command, fault no_state; at least 2 sampling periods", min=1e-4, max=1.0,
+              dynamic=True),
+    ParamSpec("position_margin", float, 0.01, "m", "a state's position may exceed the stroke "
+              f"[{STROKE_MIN:g}, {STROKE_MAX:g}] m by this much; beyond: invalid state", min=0.0, max=0.1,
+              dynamic=True),
+    ParamSpec("velocity_max", float, 3.0, "m/s", "largest valid |velocity| of a state", min=0.01,
+              max=100.0, dynamic=True),
+    ParamSpec("pressure_min", float, 0.5e5, "Pa", "smallest valid absolute chamber pressure of a state",
+              min=0.0, max=1e7, dynamic=True),
+    ParamSpec("pressure_max", float, 8.0e5, "Pa", "largest valid absolute chamber pressure of a state "
+              "(above pressure_min)", min=0.0, max=1e7, dynamic=True),
+    AUTOSTART,
 ]
 _CORE_FIELDS = ("mode", "alpha", "alpha_1", "alpha_2", "sampling_period", "u_max", "acceleration_source",
                 "acceleration_cutoff", "disturbance_ratio", "force_table")
+_BOUNDS = ("state_timeout", "position_margin", "velocity_max", "pressure_min", "pressure_max")
 
 
 def _finite(*values: float) -> bool:
@@ -94,28 +179,86 @@ def _ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
-class Controller(Node):
-    """Answers each state sample with a valve command and a status."""
+def _percentile_ms(sorted_values: list[float], q: float) -> float:
+    return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))] * 1e3
+
+
+class StateBounds:
+    """What a valid state is, and the watchdog's timeout, from the parameter values.
+
+    Raises
+    ------
+    ParameterError
+        ``state_timeout`` below :data:`MIN_TIMEOUT_PERIODS` sampling periods, or
+        ``pressure_max`` not above ``pressure_min`` (the checks one range cannot say).
+    """
+
+    def __init__(self, values: dict, sampling_period: float):
+        self.state_timeout = values["state_timeout"]
+        shortest = MIN_TIMEOUT_PERIODS * sampling_period
+        if self.state_timeout < shortest:
+            raise ParameterError("state_timeout", f"must be in [{shortest:g}, 1] s ({MIN_TIMEOUT_PERIODS} "
+                                 f"sampling periods or more), got {self.state_timeout!r}")
+        margin = values["position_margin"]
+        self.position = (STROKE_MIN - margin, STROKE_MAX + margin)
+        self.velocity_max = values["velocity_max"]
+        self.pressure = (values["pressure_min"], values["pressure_max"])
+        if not self.pressure[0] < self.pressure[1]:
+            raise ParameterError("pressure_max", f"must be above pressure_min = {self.pressure[0]:g} Pa, "
+                                 f"got {self.pressure[1]!r}")
+
+    def problem(self, s: ActuatorState) -> str | None:
+        """Why ``s`` is not a valid state (NaN fails every comparison), or None."""
+        lo, hi = self.position
+        if not lo <= s.position <= hi:
+            return f"position {s.position!r} m outside [{lo:g}, {hi:g}] m"
+        if not abs(s.velocity) <= self.velocity_max:
+            return f"velocity {s.velocity!r} m/s beyond +-{self.velocity_max:g} m/s"
+        p_lo, p_hi = self.pressure
+        for name, p in (("pressure_p", s.pressure_p), ("pressure_n", s.pressure_n)):
+            if not p_lo <= p <= p_hi:
+                return f"{name} {p!r} Pa outside [{p_lo:g}, {p_hi:g}] Pa"
+        return None
+
+
+class Controller(LifecycleNode):
+    """Answers each state sample with a valve command and a status, while ACTIVE."""
 
     def __init__(self, **node_options):
-        """``node_options``: passed to ``Node`` (``context``, ``parameter_overrides``, ...), for tests."""
+        """``node_options``: passed to ``LifecycleNode`` (``context``, ``parameter_overrides``, ...), for tests.
+
+        Raises
+        ------
+        ParameterError
+            A parameter out of its range (whatever ``autostart``), or, with
+            ``autostart``, a gain table that is missing or that the sampled loop
+            cannot hold.
+        """
         super().__init__(NODE_NAME, **node_options)
-        self.values = v = declare(self, SPECS)
-        path = config_file(v["gains_file"])
-        if not path.is_file():
-            raise ParameterError("gains_file", f"no such gain table: {str(path)!r}")
-        table = load_gain_table(path)
+        self.values = v = declare(self, SPECS, self._on_change)
         self.params = ControllerParams(**{name: v[name] for name in _CORE_FIELDS})
-        self.core = SlidingModeController(self.params, fit_nominal_model(PlantParams()), table)
+        self.bounds = StateBounds(v, self.params.sampling_period)
         self.period_ns = round(self.params.sampling_period * 1e9)
         self.lockstep = bool(self.get_parameter("use_sim_time").value)
+        self.watchdog_on = not self.lockstep
+        self.core: SlidingModeController | None = None
+        self.command_pub = self.status_pub = None
+        self._transitions = Transitions()
+        self._active = False
 
         self._refs: dict[int, Reference] = {}
         self._ref_stamps: list[int] = []  # sorted keys of _refs
         self._pending: ActuatorState | None = None  # lock-step: a state waiting for its reference
         self._origin_ns: int | None = None
         self._last_sample: int | None = None
-        self.counts = {"answered": 0, "safe": 0, "deferred": 0, "missed_states": 0}
+        self._last_state: ActuatorState | None = None  # the newest state received while active
+        self._arrival = 0.0  # s, time.monotonic() when _last_state arrived
+        self._tripped = False  # the watchdog answered _last_state already
+        self._trip_silence = math.nan  # s, since the last state at the watchdog's last trip
+        self._fault = ControllerStatus.FAULT_NONE  # of the last command published
+        self.counts = {"states": 0, "answered": 0, "safe": 0, "deferred": 0, "missed_states": 0,
+                       **{name: 0 for name in FAULT_NAMES.values()}}
+        self._compute_times: list[float] = []  # s, since the last diagnostics report
         self._loop_log = LoopLogger(self.get_logger(), LOG_PERIOD)
         self._hot: HotSubscriptions | None = None
         self._command = ValveCommand()
@@ -124,25 +267,89 @@ class Controller(Node):
 
         log = self.get_logger()
         log.info(f"parameters: {format_values(v, SPECS)}")
-        log.info(f"gain table {path}: t_F = {table.t_F:g} s, epsilon = {table.epsilon:g} s; "
-                 f"{'lock-step (deferring until the reference arrives)' if self.lockstep else 'real time'}")
-        if self.core.warning:
-            log.warn(f"force_table: {self.core.warning}")
+        log.info("lock-step (deferring until the reference arrives; state watchdog off: on sim time the "
+                 "wall time between states means nothing)" if self.lockstep else
+                 f"real time, state watchdog {self.bounds.state_timeout * 1e3:g} ms")
         for name in unknown_overrides(self, SPECS):
             log.warn(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
 
+        self._window = Window()
+        self._reported_at = time.monotonic()
+        self._foreign: list[str] = []  # other publishers on the command topic, at the last check
+        self.diagnostics = Diagnostics(self, "loop", self._report)
         # Endpoints last: once they are in the graph, the node is ready.
-        self.command_pub = self.create_publisher(ValveCommand, "actuator/command", qos.COMMAND)
-        self.status_pub = self.create_publisher(ControllerStatus, "controller/status", qos.STATUS)
         self.state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_state,
                                                   qos.STATE_LATEST)
         self.reference_sub = self.create_subscription(Reference, "reference", self._on_reference,
                                                       qos.REFERENCE)
+        autostart(self, self._transitions)
 
     def _warn(self, key: str, text) -> None:
         """A warning from the 1 kHz loop: at most one per LOG_PERIOD s and key, cheaply
         (``text`` may be a callable: a suppressed message is not even formatted)."""
         self._loop_log.warn(key, text)
+
+    # -- parameters at run time -----------------------------------------------------------
+    def _on_change(self, changes: dict) -> None:
+        """Apply accepted ``set_parameters`` values (each already within its range)."""
+        bounds = {k: changes[k] for k in _BOUNDS if k in changes}
+        if bounds:
+            self.bounds = StateBounds({**self.values, **bounds}, self.params.sampling_period)
+        gains = {k: changes[k] for k in SWITCHING_GAINS if k in changes}
+        if gains:
+            self.params = replace(self.params, **gains)
+            if self.core is not None:
+                self.core.set_switching_gains(**gains)
+        self.get_logger().info(f"set: {format_values(changes, SPECS)}")
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def on_configure(self, state):
+        return self._transitions.run(self._configure)
+
+    def _configure(self) -> None:
+        path = config_file(self.values["gains_file"])
+        if not path.is_file():
+            raise ParameterError("gains_file", f"no such gain table: {str(path)!r}")
+        table = load_gain_table(path)
+        self.core = SlidingModeController(self.params, fit_nominal_model(PlantParams()), table)
+        log = self.get_logger()
+        log.info(f"gain table {path}: t_F = {table.t_F:g} s, epsilon = {table.epsilon:g} s")
+        if self.core.warning:
+            log.warn(f"force_table: {self.core.warning}")
+        self.command_pub = self.create_lifecycle_publisher(ValveCommand, COMMAND_TOPIC, qos.COMMAND)
+        self.status_pub = self.create_lifecycle_publisher(ControllerStatus, "controller/status", qos.STATUS)
+
+    def on_activate(self, state):
+        self.core.reset()
+        self._origin_ns = self._last_sample = self._last_state = self._pending = None
+        self._tripped = False
+        self._fault = ControllerStatus.FAULT_NONE
+        self._active = True
+        self.get_logger().info("active: answering states")
+        return super().on_activate(state)
+
+    def on_deactivate(self, state):
+        self._stop_answering()
+        return super().on_deactivate(state)
+
+    def on_shutdown(self, state):
+        if self._active:
+            self._stop_answering()
+        return super().on_shutdown(state)
+
+    def _stop_answering(self) -> None:
+        """One safe command answering the last state received, then no more answers."""
+        if self._last_state is not None:
+            self._publish(self._last_state, None, ControllerStatus.FAULT_INACTIVE, time.perf_counter())
+        self._active = False
+        self._pending = None
+        self.get_logger().info("inactive: safe command published, no more answers")
+
+    def on_cleanup(self, state):
+        self.destroy_lifecycle_publisher(self.command_pub)
+        self.destroy_lifecycle_publisher(self.status_pub)
+        self.command_pub = self.status_pub = self.core = None
+        return super().on_cleanup(state)
 
     # -- references ------------------------------------------------------------------
     def _on_reference(self, msg: Reference) -> None:
@@ -183,13 +390,24 @@ class Controller(Node):
 
     # -- states ----------------------------------------------------------------------
     def _on_state(self, msg: ActuatorState) -> None:
+        if not self._active:
+            return
         start = time.perf_counter()
-        if self._last_sample is not None and msg.sample > self._last_sample + 1:
-            self.counts["missed_states"] += msg.sample - self._last_sample - 1
+        self._arrival = time.monotonic()
+        self._tripped = False
+        self.counts["states"] += 1
+        last, self._last_sample, self._last_state = self._last_sample, msg.sample, msg
+        if last is not None and msg.sample <= last:
+            # Backwards or repeated: a new stream starts here (a restarted driver's counter).
+            self._pending = None
+            self._publish(msg, None, ControllerStatus.FAULT_SAMPLE_ORDER, start)
+            self._warn("order", lambda: f"state sample {msg.sample} after {last}: taken as a new stream")
+            return
+        if last is not None and msg.sample > last + 1:
+            self.counts["missed_states"] += msg.sample - last - 1
             if not self.lockstep:
-                gap, sample = msg.sample - self._last_sample - 1, msg.sample
+                gap, sample = msg.sample - last - 1, msg.sample
                 self._warn("missed", lambda: f"missed {gap} state sample(s) before {sample}")
-        self._last_sample = msg.sample
         if self.lockstep and self._match(_ns(msg.header.stamp)) is None:
             self._pending = msg  # answered when its reference arrives
             self.counts["deferred"] += 1
@@ -204,28 +422,45 @@ class Controller(Node):
         return n * self.params.sampling_period + r * 1e-9
 
     def _answer(self, state: ActuatorState, start: float) -> None:
+        """The law's command for ``state``, or the safe one with the fault that prevents it."""
         stamp_ns = _ns(state.header.stamp)
         ref = self._match(stamp_ns)
         out = None
-        if ref is None:
-            reason = "no reference for this instant"
-        elif not _finite(state.position, state.velocity, state.pressure_p, state.pressure_n):
-            reason = "non-finite state"
+        fault = ControllerStatus.FAULT_NONE
+        problem = self.bounds.problem(state)
+        if problem is not None:
+            fault = ControllerStatus.FAULT_INVALID_STATE
+        elif ref is None:
+            fault, problem = ControllerStatus.FAULT_NO_REFERENCE, "no reference for this instant"
         elif not _finite(ref.position, ref.velocity, ref.acceleration, ref.jerk, ref.pressure_p,
                          ref.pressure_p_rate):
-            reason = "non-finite reference"
+            fault, problem = ControllerStatus.FAULT_INVALID_REFERENCE, "non-finite reference"
         else:
+            if self._fault != ControllerStatus.FAULT_NONE:
+                # Recovery: step (i) again, no derivative across the gap; the clock goes on.
+                self.core.reset()
+                previous = FAULT_NAMES[self._fault]
+                self._loop_log.info("recovered", lambda: f"valid state {state.sample} after fault {previous}: "
+                                    "reaching phase")
             out = self.core.update(self._law_time(stamp_ns), state, ref)
-            reason = None if _finite(out.u_p, out.u_n) else "non-finite control"
+            if not _finite(out.u_p, out.u_n):
+                out, fault, problem = None, ControllerStatus.FAULT_INVALID_OUTPUT, "non-finite control"
         self._drop_before(stamp_ns - self.period_ns)
+        self._publish(state, out, fault, start)
+        if problem is not None:
+            self._warn("safe", lambda: f"safe command for sample {state.sample}: {problem}")
 
+    def _publish(self, state: ActuatorState, out, fault: int, start: float) -> None:
+        """The command and status answering ``state``: the law's ``out``, or the safe
+        command with ``fault`` (``out`` None)."""
         c = self._command
         c.header.stamp = state.header.stamp
         c.sample = state.sample
         s = self._status
         s.header.stamp = state.header.stamp
         s.sample = state.sample
-        if reason is None:
+        s.fault = fault
+        if out is not None:
             c.u_p, c.u_n = out.u_p, out.u_n
             s.phase = out.phase
             s.tau, s.sigma, s.sigma_dot, s.sigma_ddot = out.tau, out.sigma, out.sigma_dot, out.sigma_ddot
@@ -241,20 +476,110 @@ class Controller(Node):
             s.u_p_unsaturated, s.u_n_unsaturated = SAFE_COMMAND
             s.saturated = False
             self.counts["safe"] += 1
-            self._warn("safe", lambda: f"safe command for sample {state.sample}: {reason}")
+            self.counts[FAULT_NAMES[fault]] += 1
+        self._fault = fault
         self.command_pub.publish(c)
         s.compute_time = time.perf_counter() - start
+        self._compute_times.append(s.compute_time)
         self.status_pub.publish(s)
+
+    # -- the state watchdog ---------------------------------------------------------------
+    def _armed(self) -> bool:
+        return self.watchdog_on and self._active and self._last_state is not None and not self._tripped
+
+    def _wait_ns(self) -> int:
+        """How long the loop may wait for messages: until the watchdog's deadline, at
+        most :data:`SERVICE_PERIOD` (the executor's turn)."""
+        if not self._armed():
+            return SERVICE_PERIOD_NS
+        left = self._arrival + self.bounds.state_timeout - time.monotonic()
+        return min(SERVICE_PERIOD_NS, max(0, math.ceil(left * 1e9)))
+
+    def _watchdog(self) -> None:
+        """No state for more than ``state_timeout``: one safe command answering the last one."""
+        if not self._armed():
+            return
+        silence = time.monotonic() - self._arrival
+        if silence > self.bounds.state_timeout:
+            self._tripped = True
+            self._trip_silence = silence
+            self._publish(self._last_state, None, ControllerStatus.FAULT_NO_STATE, time.perf_counter())
+            sample = self._last_state.sample
+            self._warn("watchdog", lambda: f"no state for {silence * 1e3:.1f} ms after sample {sample}: "
+                       "safe command")
 
     def run(self, executor) -> None:
         """Serve the subscriptions until shutdown: references, states and ``/clock``
-        waited on alone (see :mod:`hosm_ros.nodes.spinning`), the rest by ``executor``."""
+        waited on alone (see :mod:`hosm_ros.nodes.spinning`), each wait ending at the
+        state watchdog's deadline; the rest (diagnostics, parameter and lifecycle
+        services) by ``executor``."""
         hot = [self.reference_sub, self.state_sub] + [s for s in self.subscriptions if s.topic_name == "/clock"]
         self._hot = HotSubscriptions(self, hot, executor)
         priority = self.values["realtime_priority"]
         if priority and not self.lockstep:
             apply_realtime_priority(self, priority)
-        self._hot.spin()
+        freeze_startup_objects()
+        while True:
+            self._hot.spin_once(self._wait_ns())
+            self._watchdog()
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def _foreign_publishers(self) -> list[str]:
+        """Nodes other than this one publishing on the command topic (logged when it changes)."""
+        me = self.get_fully_qualified_name()
+        names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                        for i in self.get_publishers_info_by_topic(self.resolve_topic_name(COMMAND_TOPIC))}
+                       - {me})
+        if names != self._foreign:
+            if names:
+                self.get_logger().error(f"other publishers on {self.resolve_topic_name(COMMAND_TOPIC)}: "
+                                        f"{', '.join(names)}")
+            else:
+                self.get_logger().info(f"no other publisher on {self.resolve_topic_name(COMMAND_TOPIC)}")
+            self._foreign = names
+        return names
+
+    def _report(self) -> Report:
+        now = time.monotonic()
+        elapsed, self._reported_at = now - self._reported_at, now
+        d = self._window.delta(self.counts)
+        times, self._compute_times = sorted(self._compute_times), []
+        lifecycle = state_label(self)
+        foreign = self._foreign_publishers()
+        c = self.counts
+        values = {
+            "lifecycle_state": lifecycle,
+            "mode": self.params.mode,
+            "fault": "none" if self._fault == ControllerStatus.FAULT_NONE else FAULT_NAMES[self._fault],
+            "state_rate_hz": d["states"] / elapsed if elapsed > 0 else 0.0,
+            "answered": c["answered"], "answered_last_second": d["answered"],
+            "safe_commands": c["safe"], "safe_commands_last_second": d["safe"],
+            "missed_states": c["missed_states"], "missed_states_last_second": d["missed_states"],
+            **{f"faults_{name}": c[name] for name in FAULT_NAMES.values()},
+            "compute_time_p50_ms": _percentile_ms(times, 0.5) if times else 0.0,
+            "compute_time_p99_ms": _percentile_ms(times, 0.99) if times else 0.0,
+            "since_last_state_ms": (now - self._arrival) * 1e3 if self._last_state is not None else -1.0,
+            "watchdog": "on" if self.watchdog_on else "off (sim time)",
+            "state_timeout_ms": self.bounds.state_timeout * 1e3,
+            "last_trip_silence_ms": self._trip_silence * 1e3,
+            "foreign_command_publishers": ", ".join(foreign),
+        }
+        problems: list[tuple[bytes, str]] = []
+        if foreign:
+            problems.append((ERROR, f"other publishers on /actuator/command: {', '.join(foreign)}"))
+        if lifecycle != "active":
+            problems.append((OK, f"{lifecycle}: no commands"))
+        elif self._fault != ControllerStatus.FAULT_NONE:
+            problems.append((ERROR, f"faulted ({values['fault']}): safe command"))
+        elif d["safe"] or d["missed_states"]:
+            problems.append((WARN, f"last second: {d['safe']} safe commands, {d['missed_states']} missed "
+                                   "state samples"))
+        elif self._last_state is None:
+            problems.append((OK, "active, waiting for the first state"))
+        if not problems:
+            problems.append((OK, "tracking"))
+        level = worst(*(lvl for lvl, _ in problems))
+        return Report(level, "; ".join(text for lvl, text in problems if lvl == level), values)
 
     def destroy_node(self):
         if self._hot is not None:
@@ -263,8 +588,9 @@ class Controller(Node):
 
     def summary(self) -> str:
         c = self.counts
+        faults = ", ".join(f"{name} {c[name]}" for name in FAULT_NAMES.values())
         return (f"summary: answered {c['answered']}, safe commands {c['safe']}, deferred {c['deferred']}, "
-                f"missed state samples {c['missed_states']}")
+                f"missed state samples {c['missed_states']}; faults: {faults}")
 
 
 def main(args=None):
