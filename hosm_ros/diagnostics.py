@@ -16,7 +16,11 @@ not stop the reports) and publishes. The timer is an ordinary executor
 entity: the nodes' :class:`~hosm_ros.nodes.spinning.HotSubscriptions` serve it
 every ``SERVICE_PERIOD``. :class:`Window` turns the cumulative counters a node
 keeps into the counts of the last report period, which is what a level is
-judged on ("a watchdog trip in the last second": WARN).
+judged on ("a watchdog trip in the last second": WARN); :func:`count_values` and
+:func:`percentile_values` name the values alike in every node
+(``late_last_s``, ``late_total``, ``command_latency_p99_ms``);
+:class:`PublisherCheck` finds a second publisher where one is expected (two
+controllers on one bench's ``/actuator/command``).
 
 Examples
 --------
@@ -34,6 +38,7 @@ Examples
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -44,7 +49,7 @@ from rclpy.clock import Clock, ClockType
 from hosm_ros import qos
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Report", "Diagnostics", "Window", "TOPIC", "PERIOD",
-           "worst"]
+           "worst", "percentile", "count_values", "percentile_values", "publishers_of", "PublisherCheck"]
 
 OK = DiagnosticStatus.OK  # b'\x00'
 WARN = DiagnosticStatus.WARN
@@ -161,3 +166,88 @@ class Window:
         out = {k: v - self._last.get(k, 0) for k, v in counts.items()}
         self._last = dict(counts)
         return out
+
+
+def percentile(sorted_values, q: float) -> float:
+    """The ``q`` quantile of ``sorted_values`` (non-empty, ascending): the value at
+    index ``int(q n)``, as every summary and report of the nodes takes it."""
+    return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))]
+
+
+def count_values(totals: Mapping[str, int], delta: Mapping[str, int], names) -> dict:
+    """``<name>_last_s`` and ``<name>_total`` for each of ``names``: the counts of the
+    last report period (from :class:`Window`) and since the start."""
+    out = {}
+    for name in names:
+        out[f"{name}_last_s"] = delta[name]
+        out[f"{name}_total"] = totals[name]
+    return out
+
+
+def percentile_values(key: str, seconds: list[float]) -> dict:
+    """``<key>_p50_ms`` and ``<key>_p99_ms`` of durations in s (NaN if there are none)."""
+    if not seconds:
+        return {f"{key}_p50_ms": math.nan, f"{key}_p99_ms": math.nan}
+    v = sorted(seconds)
+    return {f"{key}_p50_ms": percentile(v, 0.5) * 1e3, f"{key}_p99_ms": percentile(v, 0.99) * 1e3}
+
+
+def publishers_of(node, topic: str) -> list[str]:
+    """Fully qualified names of the nodes publishing on ``topic``, one per publisher
+    (a node with two publishers is listed twice), sorted."""
+    return sorted(f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+                  for info in node.get_publishers_info_by_topic(topic))
+
+
+class PublisherCheck:
+    """Who publishes on ``topic``, where one publisher is expected, looked up when asked
+    (the nodes ask from their 1 Hz report); a change into or out of a conflict is logged.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node asking (its graph queries and logger).
+    topic : str
+        The resolved topic name.
+    exclude_self : bool
+        The node is the expected publisher itself (the controller on
+        ``/actuator/command``): :attr:`names` are the others, and any is a conflict.
+        Otherwise (the receivers) more than one publisher is.
+
+    A killed publisher's endpoint stays in the DDS graph until its lease expires
+    (seconds): the check cannot tell it from a live one meanwhile.
+    """
+
+    def __init__(self, node, topic: str, exclude_self: bool = False):
+        self._node = node
+        self.topic = topic
+        self._exclude = node.get_fully_qualified_name() if exclude_self else None
+        self.names: list[str] = []
+        self._logged: list[str] | None = None  # the conflict last logged
+
+    @property
+    def conflict(self) -> bool:
+        """At the last :meth:`check`: another publisher than the one expected."""
+        return len(self.names) > (0 if self._exclude else 1)
+
+    def describe(self) -> str:
+        """The conflict in words: ``other publishers on T: A, B`` (``exclude_self``) or
+        ``2 publishers on T: A, B``."""
+        head = "other publishers" if self._exclude else f"{len(self.names)} publishers"
+        return f"{head} on {self.topic}: {', '.join(self.names)}"
+
+    def check(self) -> list[str]:
+        """Look the publishers up now (without this node if ``exclude_self``)."""
+        names = publishers_of(self._node, self.topic)
+        if self._exclude in names:
+            names.remove(self._exclude)
+        was = self.conflict
+        self.names = names
+        if self.conflict and names != self._logged:
+            self._logged = names
+            self._node.get_logger().error(self.describe() + " (one controller per bench expected)")
+        elif was and not self.conflict:
+            self._logged = None
+            self._node.get_logger().info(f"{self.topic}: {'no other publisher' if self._exclude else 'one publisher'}"
+                                         " again")
+        return names

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from test_hardware_driver import (  # noqa: F401 - node: the in-process node fixture
-    BIN, REFERENCE_ARGS, RT_NODE, RT_PRIORITY, START_TIMEOUT, Proc, driver_args, driver_summary, fake_daq_args,
+    BIN, RT_NODE, RT_PRIORITY, START_TIMEOUT, Proc, driver_args, driver_summary, fake_daq_args,
     free_udp_ports, node, stop_all,
 )
 
@@ -233,7 +233,8 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     silence = float(_values(tripped[0])['last_trip_silence_ms']) * 1e-3
     print(f'safe state {silence * 1e3:.3f} ms after the last command (bound {SIM_SAFE_BOUND * 1e3:g} ms)')
     assert COMMAND_TIMEOUT < silence <= SIM_SAFE_BOUND
-    assert s['silence_ms']['min'] > COMMAND_TIMEOUT * 1e3, s['text']  # never early, at any trip
+    # never early, at any trip (the summary rounds to 0.01 ms; the watchdog trips strictly after)
+    assert s['silence_ms']['min'] >= COMMAND_TIMEOUT * 1e3, s['text']
     # Cross-check on /plant/truth: the valves held the safe command from a few periods
     # after the last command (never earlier than command_timeout) until the restart.
     by_sample = {g.sample: (g.u_p_applied, g.u_n_applied) for g in truth}

@@ -18,9 +18,6 @@ this module is that contract in code, ROS-free, so the two cannot drift apart:
   with the next applied command. Clock-agnostic (ns of whatever clock the caller
   uses: the simulator compares kernel reception stamps on the system clock with
   its substep instants, the driver monotonic time).
-* :class:`CommandPublishers`: who publishes on ``/actuator/command`` (one
-  controller; more is an error: a second controller or a foreign node), for the
-  nodes' ``/diagnostics``; needs only the node's graph queries.
 """
 
 from __future__ import annotations
@@ -29,8 +26,7 @@ import math
 from collections import deque
 
 __all__ = ["SAFE_COMMAND", "APPLIED", "RETRACTED", "REJECTED", "AHEAD", "IGNORED", "command_valid",
-           "command_verdict", "CommandWatchdog", "CommandPublishers", "command_publishers", "count_values",
-           "percentile_values"]
+           "command_verdict", "CommandWatchdog"]
 
 SAFE_COMMAND = (0.0, 0.0)  # V: both valves centred (closed), the air is held
 APPLIED, RETRACTED, REJECTED, AHEAD, IGNORED = "applied", "retracted", "rejected", "ahead", "ignored"
@@ -124,70 +120,3 @@ class CommandWatchdog:
         silences = (f"min {self.silence_min * 1e3:.2f} / max {self.silence_max * 1e3:.2f} / last "
                     f"{self.silence_last * 1e3:.2f} ms") if self.trips else "-"
         return f"watchdog timeouts {self.trips} (silence before each: {silences})"
-
-
-def command_publishers(node, topic: str) -> list[str]:
-    """Fully qualified names of the nodes publishing on ``topic``, one per publisher
-    (a node with two publishers is listed twice), sorted."""
-    names = []
-    for info in node.get_publishers_info_by_topic(topic):
-        namespace = info.node_namespace.rstrip("/")
-        names.append(f"{namespace}/{info.node_name}")
-    return sorted(names)
-
-
-class CommandPublishers:
-    """The publishers on the command topic, looked up when asked (the nodes ask from
-    their 1 Hz diagnostics report); more than one is an error, logged once per change.
-
-    Parameters
-    ----------
-    node : rclpy.node.Node
-        The receiving node (its graph queries and logger).
-    topic : str
-        The resolved command topic (the subscription's ``topic_name``).
-    """
-
-    def __init__(self, node, topic: str):
-        self._node = node
-        self.topic = topic
-        self.names: list[str] = []
-
-    @property
-    def foreign(self) -> bool:
-        """More than one publisher at the last :meth:`check`."""
-        return len(self.names) > 1
-
-    def check(self) -> list[str]:
-        """Look the publishers up now; log a change into or out of the error."""
-        names = command_publishers(self._node, self.topic)
-        if names != self.names:
-            if len(names) > 1:
-                self._node.get_logger().error(f"{len(names)} publishers on {self.topic}: {', '.join(names)} "
-                                              "(one controller expected)")
-            elif self.foreign:
-                self._node.get_logger().info(f"{len(names)} publisher(s) on {self.topic} again: "
-                                             f"{', '.join(names) or 'none'}")
-            self.names = names
-        return names
-
-
-# -- /diagnostics values, the same keys from both nodes ---------------------------------------
-
-def count_values(totals: dict, delta: dict, names) -> dict:
-    """``<name>_last_s`` and ``<name>_total`` for each of ``names`` (counts of the last
-    report period, from :class:`hosm_ros.diagnostics.Window`, and since the start)."""
-    out = {}
-    for name in names:
-        out[f"{name}_last_s"] = delta[name]
-        out[f"{name}_total"] = totals[name]
-    return out
-
-
-def percentile_values(key: str, seconds: list[float]) -> dict:
-    """``<key>_p50_ms`` and ``<key>_p99_ms`` of durations in s (NaN if there are none)."""
-    if not seconds:
-        return {f"{key}_p50_ms": math.nan, f"{key}_p99_ms": math.nan}
-    v = sorted(seconds)
-    pick = lambda q: v[min(len(v) - 1, int(q * len(v)))] * 1e3  # noqa: E731 - format_percentiles' rule
-    return {f"{key}_p50_ms": pick(0.5), f"{key}_p99_ms": pick(0.99)}

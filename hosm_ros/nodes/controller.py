@@ -92,7 +92,7 @@ from hosm_ros.core.gains import load_gain_table
 from hosm_ros.core.nominal import fit_nominal_model
 from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN
-from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window, worst
+from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, percentile_values, worst
 from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
 from hosm_ros.nodes.spinning import (
     SERVICE_PERIOD,
@@ -177,10 +177,6 @@ def _finite(*values: float) -> bool:
 
 def _ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
-def _percentile_ms(sorted_values: list[float], q: float) -> float:
-    return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))] * 1e3
 
 
 class StateBounds:
@@ -275,7 +271,8 @@ class Controller(LifecycleNode):
 
         self._window = Window()
         self._reported_at = time.monotonic()
-        self._foreign: list[str] = []  # other publishers on the command topic, at the last check
+        # Other publishers on the command topic than this node: a second controller, a foreign node.
+        self._command_pubs = PublisherCheck(self, self.resolve_topic_name(COMMAND_TOPIC), exclude_self=True)
         self.diagnostics = Diagnostics(self, "loop", self._report)
         # Endpoints last: once they are in the graph, the node is ready.
         self.state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_state,
@@ -524,28 +521,13 @@ class Controller(LifecycleNode):
             self._watchdog()
 
     # -- diagnostics -----------------------------------------------------------------------
-    def _foreign_publishers(self) -> list[str]:
-        """Nodes other than this one publishing on the command topic (logged when it changes)."""
-        me = self.get_fully_qualified_name()
-        names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                        for i in self.get_publishers_info_by_topic(self.resolve_topic_name(COMMAND_TOPIC))}
-                       - {me})
-        if names != self._foreign:
-            if names:
-                self.get_logger().error(f"other publishers on {self.resolve_topic_name(COMMAND_TOPIC)}: "
-                                        f"{', '.join(names)}")
-            else:
-                self.get_logger().info(f"no other publisher on {self.resolve_topic_name(COMMAND_TOPIC)}")
-            self._foreign = names
-        return names
-
     def _report(self) -> Report:
         now = time.monotonic()
         elapsed, self._reported_at = now - self._reported_at, now
         d = self._window.delta(self.counts)
-        times, self._compute_times = sorted(self._compute_times), []
+        times, self._compute_times = self._compute_times, []
         lifecycle = state_label(self)
-        foreign = self._foreign_publishers()
+        foreign = self._command_pubs.check()
         c = self.counts
         values = {
             "lifecycle_state": lifecycle,
@@ -556,8 +538,7 @@ class Controller(LifecycleNode):
             "safe_commands": c["safe"], "safe_commands_last_second": d["safe"],
             "missed_states": c["missed_states"], "missed_states_last_second": d["missed_states"],
             **{f"faults_{name}": c[name] for name in FAULT_NAMES.values()},
-            "compute_time_p50_ms": _percentile_ms(times, 0.5) if times else 0.0,
-            "compute_time_p99_ms": _percentile_ms(times, 0.99) if times else 0.0,
+            **percentile_values("compute_time", times),
             "since_last_state_ms": (now - self._arrival) * 1e3 if self._last_state is not None else -1.0,
             "watchdog": "on" if self.watchdog_on else "off (sim time)",
             "state_timeout_ms": self.bounds.state_timeout * 1e3,
@@ -566,7 +547,7 @@ class Controller(LifecycleNode):
         }
         problems: list[tuple[bytes, str]] = []
         if foreign:
-            problems.append((ERROR, f"other publishers on /actuator/command: {', '.join(foreign)}"))
+            problems.append((ERROR, self._command_pubs.describe()))
         if lifecycle != "active":
             problems.append((OK, f"{lifecycle}: no commands"))
         elif self._fault != ControllerStatus.FAULT_NONE:

@@ -100,11 +100,11 @@ from rclpy.lifecycle import LifecycleNode
 
 from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
-from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window
+from hosm_ros.diagnostics import (ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, count_values,
+                                  percentile_values)
 from hosm_ros.drivers.backend import BACKENDS, DaqBackend, create_backend
 from hosm_ros.drivers.calibration import SENSORS, Calibration, load_calibration
-from hosm_ros.drivers.safety import (APPLIED, REJECTED, RETRACTED, CommandPublishers, CommandWatchdog,
-                                     command_verdict, count_values, percentile_values)
+from hosm_ros.drivers.safety import APPLIED, REJECTED, RETRACTED, CommandWatchdog, command_verdict
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
 from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
@@ -209,7 +209,7 @@ class HardwareDriver(LifecycleNode):
         self.state_pub = self.create_publisher(ActuatorState, "actuator/state", qos.STATE)
         self.command_sub = self.create_subscription(
             ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
-        self.command_pubs = CommandPublishers(self, self.command_sub.topic_name)
+        self.command_pubs = PublisherCheck(self, self.command_sub.topic_name)
         self._window = Window()
         self._reported = time.monotonic()
         self.diagnostics = Diagnostics(self, "loop", self._report, hardware_id=self.backend.describe())
@@ -519,9 +519,8 @@ class HardwareDriver(LifecycleNode):
                   "safe_now": self._output_safe, "watchdog_tripped": wd.tripped,
                   "command_timeout_ms": wd.timeout_ns * 1e-6, "last_trip_silence_ms": wd.silence_last * 1e3,
                   "in_force_sample": self._applied, "command_publishers": ", ".join(publishers) or "none"}
-        if self.command_pubs.foreign:
-            return Report(ERROR, f"{len(publishers)} publishers on {self.command_pubs.topic}: "
-                                 f"{', '.join(publishers)}", values)
+        if self.command_pubs.conflict:
+            return Report(ERROR, self.command_pubs.describe(), values)
         if wd.tripped:
             return Report(ERROR, f"safe state: no command since sample {self._applied} (watchdog, "
                                  f"{wd.timeout_ns * 1e-6:g} ms)", values)

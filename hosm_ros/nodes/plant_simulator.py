@@ -85,9 +85,9 @@ from rosgraph_msgs.msg import Clock
 from hosm_ros import qos
 from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
-from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window
-from hosm_ros.drivers.safety import (APPLIED, RETRACTED, SAFE_COMMAND, CommandPublishers, CommandWatchdog,
-                                     command_valid, command_verdict, count_values, percentile_values)
+from hosm_ros.diagnostics import (ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, count_values,
+                                  percentile_values)
+from hosm_ros.drivers.safety import APPLIED, RETRACTED, SAFE_COMMAND, CommandWatchdog, command_valid, command_verdict
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
                                      apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
@@ -193,7 +193,7 @@ class PlantSimulator(Node):
         self.command_sub = self.create_subscription(
             ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
         self._hot: HotSubscriptions | None = None  # waits on the command subscription alone
-        self.command_pubs = CommandPublishers(self, self.command_sub.topic_name)
+        self.command_pubs = PublisherCheck(self, self.command_sub.topic_name)
 
         self._state = ActuatorState()
         self._truth = PlantTruth()
@@ -504,9 +504,8 @@ class PlantSimulator(Node):
                   "command_timeout_ms": wd.timeout_ns * 1e-6,
                   "last_trip_silence_ms": wd.silence_last * 1e3, "in_force_sample": self._in_force,
                   "command_publishers": ", ".join(publishers) or "none"}
-        if self.command_pubs.foreign:
-            return Report(ERROR, f"{len(publishers)} publishers on {self.command_pubs.topic}: "
-                                 f"{', '.join(publishers)}", values)
+        if self.command_pubs.conflict:
+            return Report(ERROR, self.command_pubs.describe(), values)
         if wd.tripped:
             return Report(ERROR, f"safe state: no command since sample {self._in_force} (watchdog, "
                                  f"{wd.timeout_ns * 1e-6:g} ms)", values)

@@ -40,6 +40,8 @@ from rclpy.logging import LoggingSeverity
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 
+from hosm_ros.diagnostics import percentile
+
 __all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "apply_realtime_priority", "format_percentiles",
            "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp"]
 
@@ -200,8 +202,7 @@ def format_percentiles(values: list[float]) -> str:
     if not values:
         return "n/a"
     v = sorted(values)
-    pick = lambda q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
-    return f"p50 {pick(0.5) * 1e3:.3f} / p99 {pick(0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
+    return f"p50 {percentile(v, 0.5) * 1e3:.3f} / p99 {percentile(v, 0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
 
 
 def apply_realtime_priority(node, priority: int) -> None:
