@@ -50,6 +50,7 @@ setup(
             'bag_recorder = hosm_ros.nodes.bag_recorder:main',
             'hosm-analyze = hosm_ros.cli.analyze:main',
             'hosm-bag = hosm_ros.cli.bag:main',
+            'hosm-diagnostics = hosm_ros.cli.diagnostics:main',
             'bag_player = hosm_ros.nodes.bag_player:main',
             'hardware_driver = hosm_ros.nodes.hardware_driver:main',
             'fake_daq = hosm_ros.drivers.fake_daq:main',

@@ -48,6 +48,7 @@ REFERENCE = ("/reference", "hosm_ros_msgs/msg/Reference")
 STATUS = ("/controller/status", "hosm_ros_msgs/msg/ControllerStatus")
 TRUTH = ("/plant/truth", "hosm_ros_msgs/msg/PlantTruth")
 CLOCK = ("/clock", "rosgraph_msgs/msg/Clock")
+DIAGNOSTICS = ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
 
 
 # -- fixtures and helpers ---------------------------------------------------------------
@@ -118,12 +119,13 @@ def _interrupt(proc: subprocess.Popen, out: Path) -> int:
 
 # -- each node alone, as a user starts it ---------------------------------------------------
 CASES = {
-    "plant_simulator": ([], {STATE, TRUTH}, {COMMAND}),
-    "plant_simulator lockstep": (["timing:=lockstep"], {STATE, TRUTH, CLOCK}, {COMMAND}),
-    "controller": ([], {COMMAND, STATUS}, {STATE, REFERENCE}),
-    "controller sim time": (["use_sim_time:=true", "mode:=mimo"], {COMMAND, STATUS}, {STATE, REFERENCE, CLOCK}),
-    "reference": ([], {REFERENCE}, {STATE}),  # the first state sample starts the task
-    "reference sim time": (["use_sim_time:=true"], {REFERENCE}, {CLOCK}),
+    "plant_simulator": ([], {STATE, TRUTH, DIAGNOSTICS}, {COMMAND}),
+    "plant_simulator lockstep": (["timing:=lockstep"], {STATE, TRUTH, CLOCK, DIAGNOSTICS}, {COMMAND}),
+    "controller": ([], {COMMAND, STATUS, DIAGNOSTICS}, {STATE, REFERENCE}),
+    "controller sim time": (["use_sim_time:=true", "mode:=mimo"], {COMMAND, STATUS, DIAGNOSTICS},
+                            {STATE, REFERENCE, CLOCK}),
+    "reference": ([], {REFERENCE, DIAGNOSTICS}, {STATE}),  # the first state sample starts the task
+    "reference sim time": (["use_sim_time:=true"], {REFERENCE, DIAGNOSTICS}, {CLOCK}),
 }
 
 
@@ -147,7 +149,7 @@ def test_recorder_in_graph_and_clean_exit(graph, ros_env, tmp_path):
     proc, out = _start("bag_recorder", f"path:={tmp_path / 'alone.mcap'}", env=ros_env, tmp_path=tmp_path,
                        node_name=unique)
     try:
-        _wait_for(graph, unique, set(), set(), proc, out)
+        _wait_for(graph, unique, {DIAGNOSTICS}, set(), proc, out)
         # In the graph from its first line of __init__; ready once the file is open.
         deadline = time.monotonic() + GRAPH_TIMEOUT
         while "recording to" not in out.read_text() and time.monotonic() < deadline:
