@@ -313,7 +313,7 @@ def _scan(path: Path | list[Path], progress: Progress | None):
     report = None
     if progress is not None:
         def report(done: int, size: int) -> None:
-            progress(SCAN_SHARE * done / max(size, 1), "scanning")
+            progress(SCAN_SHARE * (done / max(size, 1)), "scanning")  # never above SCAN_SHARE
     for channel_id, _, log_time, publish_time, data in scan.messages(report):
         counts[channel_id] = counts.get(channel_id, 0) + 1
         target = wanted.get(channel_id, False)
