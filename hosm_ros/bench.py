@@ -1,9 +1,12 @@
 """``make bench``: the stack's floor and the real-time graph, measured in one run.
 
-1. **Floor**: a bare rclpy ping-pong at 1 kHz between two processes, with the
-   graph's own message types and QoS (``ActuatorState`` out, ``ValveCommand``
-   back): rate, losses and round-trip p50/p99/max. Nothing of hosm_ros runs,
-   so this is what rclpy on this machine can do.
+1. **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
+   message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
+   losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
+   ``rclpy.spin``, what rclpy does out of the box) and tuned the way the loop's
+   nodes run (absolute deadlines, :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
+   frozen GC, ``SCHED_FIFO``). No control law and no plant run: this is what
+   rclpy on this machine can do.
 2. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
    the bag's loop health and tracking next to a lock-step run of the same
    settings (the deterministic reference).
@@ -31,28 +34,40 @@ __all__ = ["main", "ping_pong"]
 PERIOD = 1e-3  # s, the loop's sampling period
 
 
-def _pong() -> int:
-    """Echo every ActuatorState as a ValveCommand with the same sample and stamp."""
+def _pong(tuned: bool) -> int:
+    """Echo every ActuatorState as a ValveCommand with the same sample and stamp.
+
+    ``tuned``: the nodes' own way of waiting (:class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
+    frozen garbage collector, ``SCHED_FIFO`` at hosm-bringup's priority) instead of ``rclpy.spin``.
+    """
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from hosm_ros_msgs.msg import ActuatorState, ValveCommand
 
     from . import qos
+    from .bringup import RT_PRIORITY
+    from .nodes.spinning import HotSubscriptions, set_realtime_priority
 
     rclpy.init()
     node = rclpy.create_node("hosm_bench_pong")
     pub = node.create_publisher(ValveCommand, "bench/command", qos.COMMAND)
+    out = ValveCommand()
 
     def echo(msg: ActuatorState) -> None:
-        out = ValveCommand()
         out.header = msg.header
         out.sample = msg.sample
         pub.publish(out)
 
-    node.create_subscription(ActuatorState, "bench/state", echo, qos.STATE)
+    sub = node.create_subscription(ActuatorState, "bench/state", echo, qos.STATE_LATEST if tuned else qos.STATE)
     try:
-        rclpy.spin(node)
+        if tuned:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            set_realtime_priority(RT_PRIORITY)
+            HotSubscriptions(node, [sub], executor).spin()
+        else:
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -61,20 +76,30 @@ def _pong() -> int:
     return 0
 
 
-def ping_pong(duration: float) -> dict:
+def ping_pong(duration: float, tuned: bool = False) -> dict:
     """Run the ping side here and the pong in a subprocess; return the figures.
 
-    The ping is a plain ``create_timer(0.001)`` spun by ``rclpy.spin_once``,
-    as in the measurements of ``shared/notes/ros2-on-wheels.md``; both ends use
-    the graph's keep-last-10 profiles (``qos.STATE``, ``qos.COMMAND``).
+    Plain (``tuned`` false): the ping is a ``create_timer(0.001)`` spun by
+    ``rclpy.spin_once`` and the pong ``rclpy.spin``, as in the measurements of
+    ``shared/notes/ros2-on-wheels.md``: what rclpy does out of the box.
+    Tuned: both ends as the loop's nodes run (the ping on absolute 1 ms deadlines as
+    the simulator, waiting with :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
+    garbage collector frozen, ``SCHED_FIFO`` at hosm-bringup's priority where
+    permitted; the pong with the controller's keep-last-1 state subscription):
+    the best this stack does here, with no control law and no plant.
+    Both use the graph's QoS profiles (``qos.STATE``, ``qos.COMMAND``).
     """
     import rclpy
+    from rclpy.executors import SingleThreadedExecutor
 
     from hosm_ros_msgs.msg import ActuatorState, ValveCommand
 
     from . import qos
+    from .bringup import RT_PRIORITY
+    from .nodes.spinning import HotSubscriptions, freeze_startup_objects, set_realtime_priority
 
-    pong = subprocess.Popen([sys.executable, "-m", "hosm_ros.bench", "--pong"], start_new_session=True)
+    pong = subprocess.Popen([sys.executable, "-m", "hosm_ros.bench", "--pong"] + (["--tuned"] if tuned else []),
+                            start_new_session=True)
     rclpy.init()
     node = rclpy.create_node("hosm_bench_ping")
     n = int(duration / PERIOD)
@@ -98,19 +123,32 @@ def ping_pong(duration: float) -> dict:
         pub.publish(msg)
 
     pub = node.create_publisher(ActuatorState, "bench/state", qos.STATE)
-    node.create_subscription(ValveCommand, "bench/command", back, qos.COMMAND)
+    sub = node.create_subscription(ValveCommand, "bench/command", back, qos.COMMAND)
     try:
         deadline = time.monotonic() + 20.0
         while pub.get_subscription_count() == 0 or node.count_publishers("bench/command") == 0:
             rclpy.spin_once(node, timeout_sec=0.05)
             if time.monotonic() > deadline:
                 raise RuntimeError("bench: the pong process never connected")
-        node.create_timer(PERIOD, tick)
-        while len(ticks) < n:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        end = time.monotonic() + 0.2
-        while time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.01)
+        if tuned:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            hot = HotSubscriptions(node, [sub], executor)
+            set_realtime_priority(RT_PRIORITY)
+            freeze_startup_objects()
+            t0 = time.perf_counter() + 0.1
+            for k in range(n + 200):  # 200 periods more for the last answers
+                while (left := t0 + k * PERIOD - time.perf_counter()) > 0:
+                    hot.spin_once(int(left * 1e9))
+                tick()
+            hot.destroy()
+        else:
+            node.create_timer(PERIOD, tick)
+            while len(ticks) < n:
+                rclpy.spin_once(node, timeout_sec=0.1)
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.01)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -145,17 +183,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
     ap.add_argument("--skip-graph", action="store_true", help="only the ping-pong floor")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--tuned", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.pong:
-        return _pong()
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    floor = ping_pong(args.duration)
-    print(f"floor: bare rclpy ping-pong, {floor['samples']} samples at {floor['rate_hz']:.1f} Hz")
-    print(
-        f"  lost {floor['lost']}, answered within 1 ms {100 * floor['answered_within_period']:.2f} %, "
-        f"round trip p50 {floor['rtt_p50_ms']:.3f} ms, p99 {floor['rtt_p99_ms']:.3f} ms, "
-        f"max {floor['rtt_max_ms']:.3f} ms"
-    )
+        return _pong(args.tuned)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never off this machine
+    for tuned, name in ((False, "bare rclpy (timer, rclpy.spin)"), (True, "tuned as the loop's nodes")):
+        floor = ping_pong(args.duration, tuned)
+        print(f"floor, {name}: ping-pong, {floor['samples']} samples at {floor['rate_hz']:.1f} Hz")
+        print(
+            f"  lost {floor['lost']}, answered within 1 ms {100 * floor['answered_within_period']:.2f} %, "
+            f"round trip p50 {floor['rtt_p50_ms']:.3f} ms, p99 {floor['rtt_p99_ms']:.3f} ms, "
+            f"max {floor['rtt_max_ms']:.3f} ms"
+        )
     if args.skip_graph:
         return 0
     with tempfile.TemporaryDirectory() as tmp:

@@ -211,8 +211,9 @@ class Bringup:
         a = self.args
         lockstep = a.timing == "lockstep"
         # /actuator/state subscriptions before sample 0: the controller, the recorder, and
-        # in real time the reference (its first state sample starts the task).
-        state_subscribers = 1 + (not a.no_bag) + (not lockstep)
+        # the reference (it publishes ahead of the states; in real time the first one
+        # starts the task).
+        state_subscribers = 2 + (not a.no_bag)
         sim = {"timing": a.timing, "duration": self.duration,
                "wait_for_subscribers": state_subscribers, "graph_timeout": SIM_GRAPH_TIMEOUT,
                "settle_time": SETTLE_TIME, "progress_period": PROGRESS_PERIOD}

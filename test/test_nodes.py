@@ -125,7 +125,7 @@ CASES = {
     "controller sim time": (["use_sim_time:=true", "mode:=mimo"], {COMMAND, STATUS, DIAGNOSTICS},
                             {STATE, REFERENCE, CLOCK}),
     "reference": ([], {REFERENCE, DIAGNOSTICS}, {STATE}),  # the first state sample starts the task
-    "reference sim time": (["use_sim_time:=true"], {REFERENCE, DIAGNOSTICS}, {CLOCK}),
+    "reference sim time": (["use_sim_time:=true"], {REFERENCE, DIAGNOSTICS}, {STATE, CLOCK}),
 }
 
 
@@ -348,8 +348,6 @@ def test_controller_defers_in_lockstep(graph):
 
 # -- the reference node, in-process ----------------------------------------------------------
 def test_reference_lockstep_samples(graph):
-    from rosgraph_msgs.msg import Clock
-
     from hosm_ros.nodes.reference import ReferenceNode
 
     node = ReferenceNode(parameter_overrides=[Parameter("use_sim_time", value=True)])
@@ -358,9 +356,7 @@ def test_reference_lockstep_samples(graph):
         node._next = 0
         node._publish_until(0)
         assert [m.sample for m in capture.messages] == list(range(51))  # 50 ms ahead at 1 ms
-        clock = Clock()
-        clock.clock.sec, clock.clock.nanosec = 2, 500_000_000
-        node._on_clock(clock)
+        node._on_lockstep_state(_state(2500, 2_500_000_000))  # the state at sim time 2.5 s
         msgs = capture.messages
         assert msgs[-1].sample == 2550
         traj = Trajectory(TrajectoryParams())

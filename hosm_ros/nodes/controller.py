@@ -93,6 +93,7 @@ from hosm_ros.core.nominal import fit_nominal_model
 from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN
 from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, percentile_values, worst
+from hosm_ros.drivers.safety import SAFE_COMMAND  # the contract's safe command
 from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
 from hosm_ros.nodes.spinning import (
     SERVICE_PERIOD,
@@ -109,7 +110,6 @@ NODE_NAME = "controller"
 MODES = {"siso": ControllerStatus.MODE_SISO, "mimo": ControllerStatus.MODE_MIMO}
 REFERENCE_KEEP = 1000  # reference samples kept at most (the look-ahead is ~50)
 LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
-SAFE_COMMAND = (0.0, 0.0)  # V: both valves centred
 COMMAND_TOPIC = "actuator/command"
 MIN_TIMEOUT_PERIODS = 2  # state_timeout >= this many sampling periods
 SERVICE_PERIOD_NS = round(SERVICE_PERIOD * 1e9)

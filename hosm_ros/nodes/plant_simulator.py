@@ -18,10 +18,7 @@ Timing (parameter ``timing``)
         ``hosm-sim`` exactly. A command that does not come in time is counted
         missing and the plant gets the safe command (0 V, valves centred) for that
         period, not the previous command: the driver side's rule when commands stop
-        (the next answer applies again). While it waits, ``/clock`` is
-        published again (same time) every ``CLOCK_REPEAT`` s: a node whose
-        ``/clock`` subscription matched after the tick (the reference, which
-        publishes ahead on each tick) would otherwise wait for ever.
+        (the next answer applies again).
     ``realtime``
         Wall clock: sample k at t_k = t_0 + k T (t_0 on the T grid of the system
         clock), absolute deadlines so that late wake-ups do not accumulate. Each
@@ -98,7 +95,6 @@ GRAPH_POLL = 0.05  # s, how often the start-up wait looks at the graph
 ACK_TIMEOUT = 2.0  # s, at the end: wait this long for subscribers to acknowledge
 LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
 MAX_LAG_PERIODS = 3  # realtime: a sample due longer ago than this many periods is skipped
-CLOCK_REPEAT = 0.05  # s, wall: lock-step, /clock said again while a command is this late
 
 _D = PlantParams()
 SPECS = [
@@ -212,7 +208,7 @@ class PlantSimulator(Node):
         # "missing": published samples that no applied command answered (counted when a newer
         # sample's command is applied; those after the last one, in the summary)
         self.counts = {"answered": 0, "late": 0, "missing": 0, "ignored": 0, "ahead": 0, "rejected": 0,
-                       "retracted": 0, "skipped": 0, "clock_repeats": 0}
+                       "retracted": 0, "skipped": 0}
         self._latency: list[float] = []  # s, command arrival - sample instant (real time)
         self._window_latency: list[float] = []  # the same, since the last diagnostics report
         self._lateness: list[float] = []  # s, state publication - sample instant (real time)
@@ -364,23 +360,14 @@ class PlantSimulator(Node):
             self._expected, self._answer = k, None
             self._publish(plant, k, stamp_ns)
             deadline = time.monotonic() + timeout
-            repeat = time.monotonic() + CLOCK_REPEAT
             while self._answer is None:
-                now = time.monotonic()
-                left = deadline - now
+                left = deadline - time.monotonic()
                 if left <= 0.0:
                     self.counts["missing"] += 1
                     self._warn("timeout", lambda: f"no command for sample {k} within {timeout:g} s; "
                                                   "safe command (0 V) for this period")
                     break
-                if now >= repeat:
-                    # A subscription matched after this tick went out never got it (volatile),
-                    # and a node waiting on /clock (the reference, to publish ahead) would
-                    # wait for ever: say the same time again.
-                    self.clock_pub.publish(self._clock_msg)
-                    self.counts["clock_repeats"] += 1
-                    repeat = now + CLOCK_REPEAT
-                self._wait(min(left, repeat - now) * 1e9)
+                self._wait(left * 1e9)
             if self._answer is not None:
                 self._u = self._answer
                 self.counts["answered"] += 1
@@ -528,8 +515,7 @@ class PlantSimulator(Node):
             return (
                 f"summary: {n} samples ({n * self.params.sampling_period:.3f} s simulated) in {wall:.2f} s "
                 f"wall, {n / wall:.0f} samples/s; commands answered {c['answered']}, missing {c['missing']}, "
-                f"ignored {c['ignored']}, ahead {c['ahead']}, rejected {c['rejected']}; /clock repeated "
-                f"{c['clock_repeats']} times")
+                f"ignored {c['ignored']}, ahead {c['ahead']}, rejected {c['rejected']}")
         published = n - c["skipped"]
         missing = published - c["answered"] - c["late"]  # the counted ones and those after the last command
         return (

@@ -15,7 +15,12 @@ Timing
         start = sim time 0, the instant of the simulator's sample 0, so that
         sample k's stamp equals state k's stamp to the nanosecond and its time
         is ``k * T`` as in ``hosm-sim``. Samples 0 .. lookahead go out at once;
-        each ``/clock`` tick c then brings the samples up to c + lookahead.
+        each ``/actuator/state`` sample k then brings the samples up to k +
+        lookahead. (The states, not ``/clock``: the simulator waits for this
+        node's state subscription before sample 0, and a reliable publisher
+        delivers to every subscription it matched; a ``/clock`` subscription
+        discovered late would miss ticks, and the loop would wait for a
+        reference that never comes.)
     real time
         start = the node's start, rounded down to the T grid of the system clock
         (the simulator uses the same grid, so stamps match exactly); a wall timer
@@ -43,7 +48,6 @@ import time
 
 from hosm_ros_msgs.msg import ActuatorState, Reference
 from rclpy.node import Node
-from rosgraph_msgs.msg import Clock
 
 from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
@@ -124,9 +128,10 @@ class ReferenceNode(Node):
         self._next = 0  # next sample index to publish
         self._hot: HotSubscriptions | None = None
         if self.lockstep:
-            self.clock_sub = self.create_subscription(Clock, "clock", self._on_clock, qos.CLOCK)
             self._start(0)
             self._publish_until(0)
+            self._state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_lockstep_state,
+                                                       qos.STATE_LATEST)
         else:
             self.delay = None  # the task waits for the first state sample
             self._start(time.time_ns() // self.period_ns * self.period_ns)
@@ -156,8 +161,8 @@ class ReferenceNode(Node):
             self._next = k + 1
 
     # -- lock-step -------------------------------------------------------------------
-    def _on_clock(self, msg: Clock) -> None:
-        self._publish_until(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+    def _on_lockstep_state(self, msg: ActuatorState) -> None:
+        self._publish_until(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
     # -- real time -------------------------------------------------------------------
     def _on_first_state(self, msg: ActuatorState) -> None:
@@ -201,13 +206,14 @@ class ReferenceNode(Node):
 
     # -- spinning --------------------------------------------------------------------
     def run(self, executor) -> None:
-        """Until shutdown. Lock-step: ``/clock`` (1 message per sample, to this node's
-        subscription and its TimeSource's) waited on alone, see
+        """Until shutdown. Lock-step: the state subscription and the TimeSource's
+        ``/clock`` (1 message per sample each) waited on alone, see
         :mod:`hosm_ros.nodes.spinning`; real time: the executor (timers)."""
         if not self.lockstep:
             executor.spin()
             return
-        self._hot = HotSubscriptions(self, [s for s in self.subscriptions if s.topic_name == "/clock"], executor)
+        clock = [s for s in self.subscriptions if s.topic_name == "/clock"]
+        self._hot = HotSubscriptions(self, [self._state_sub] + clock, executor)
         self._hot.spin()
 
     def destroy_node(self):
