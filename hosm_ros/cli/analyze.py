@@ -140,9 +140,9 @@ LOOP_ROWS = (
     ("compute_time_max_s", "compute time max", 1e3, "ms"),
     # Gaps the recorder saw in each topic's sample counter: any cause (a state the
     # controller did not answer leaves a gap in /actuator/command and /controller/status).
-    ("recorder_missed", "recorder: gaps in sample (any cause)", 1.0, ""),
+    ("recorder_missed", "recorder: gaps (any)", 1.0, ""),
     # What the middleware reported the recorder's own subscriptions lost.
-    ("recorder_lost", "recorder: lost by it (QoS)", 1.0, ""),
+    ("recorder_lost", "recorder: lost (QoS)", 1.0, ""),
     ("clock", "clock of the stamps", 1.0, ""),
 )
 # Settings shown first, in this order, when a bag has them.
