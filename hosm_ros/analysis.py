@@ -64,6 +64,7 @@ from .bag.directory import bag_files, is_bag_directory, unlisted_files
 from .bag.reader import (
     COMMAND_TOPIC,
     DEFAULT_TOPICS,
+    DIAGNOSTICS_TOPIC,
     REFERENCE_TOPIC,
     STATE_TOPIC,
     STATUS_TOPIC,
@@ -79,6 +80,7 @@ from .bag.reader import (
 from .bag.recover import BagFileError, McapScan, check_bag_file, read_summary
 from .core.metrics import Metrics, compute_metrics, rest_mask
 from .core.plant import PlantParams
+from .diagnostics import CPU_KEY
 
 __all__ = [
     "EXPECTED_TYPES",
@@ -103,7 +105,9 @@ EXPECTED_TYPES = {
     REFERENCE_TOPIC: "hosm_ros_msgs/msg/Reference",
     STATUS_TOPIC: "hosm_ros_msgs/msg/ControllerStatus",
     TRUTH_TOPIC: "hosm_ros_msgs/msg/PlantTruth",
+    DIAGNOSTICS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
 }
+KEPT_TOPICS = (STATUS_TOPIC, DIAGNOSTICS_TOPIC)  # decoded whole (the others: the fields loop health needs)
 MODES = {0: "siso", 1: "mimo"}  # ControllerStatus.MODE_SISO, MODE_MIMO
 # Share of the progress bar for the raw pass; the decoding in signals_from_bag takes the
 # rest (measured: the raw pass is ~5-15 us a message, the decoding 50-150 us).
@@ -139,6 +143,9 @@ class LoopHealth:
     compute_time_max_s: float | None
     recorder_missed: int | None  # samples the recorder saw skipped (all topics), if it said
     recorder_lost: int | None  # messages the middleware reported lost, if it said
+    # Mean CPU use of each node (% of one core) over its /diagnostics reports recorded
+    # while states flowed (the reports' cpu_percent; empty if none were recorded).
+    cpu_percent: dict[str, float]
     clock: str  # "system" or "simulated": the clock of the state stamps
     latency_basis: str  # what latency measures (see the module docstring)
 
@@ -217,7 +224,8 @@ class _Raw:
         self.publish_ns: list[int] = []
         self.stamp_ns: list[int] = []
         self.sample: list[int] = []
-        self.data: list[bytes] = []  # every message (status only)
+        self.data: list[bytes] = []  # every message (KEPT_TOPICS only)
+        self.data_log_ns: list[int] = []  # their receive times
         self.calibration: list[bytes] = []  # the first few, to time the decoding
 
     def add(self, log_time: int, publish_time: int, data: bytes, loop: bool, keep: bool) -> None:
@@ -225,6 +233,7 @@ class _Raw:
             self.calibration.append(data)
         if keep:
             self.data.append(data)
+            self.data_log_ns.append(log_time)
         if loop:
             self.log_ns.append(log_time)
             self.publish_ns.append(publish_time)
@@ -325,7 +334,7 @@ def _scan(path: Path | list[Path], progress: Progress | None):
             typ = schema.name if schema is not None else ""
             ok = typ == EXPECTED_TYPES.get(channel.topic) and channel.message_encoding == "cdr"
             loop = channel.topic in (STATE_TOPIC, COMMAND_TOPIC)
-            target = (channel.topic, loop, channel.topic == STATUS_TOPIC) if ok else None
+            target = (channel.topic, loop, channel.topic in KEPT_TOPICS) if ok else None
             wanted[channel_id] = target
         if target is not None:
             try:
@@ -423,7 +432,27 @@ def _first_per_sample(r: _Raw) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     return unique, stamp_ns[pick], log_ns[pick], publish_ns[pick], int(samples.size - unique.size)
 
 
-def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]) -> LoopHealth:
+def _cpu_percent(scan, raw: dict[str, _Raw]) -> dict[str, float]:
+    """Mean ``cpu_percent`` per node over the /diagnostics reports received between the
+    first and the last state (the run itself, not the start-up waits)."""
+    diag, states = raw.get(DIAGNOSTICS_TOPIC), raw.get(STATE_TOPIC)
+    if diag is None or states is None or not states.log_ns:
+        return {}
+    first, last = min(states.log_ns), max(states.log_ns)
+    shares: dict[str, list[float]] = {}
+    for log_ns, msg in zip(diag.data_log_ns, _decode_all(scan, diag, DIAGNOSTICS_TOPIC)):
+        if not first <= log_ns <= last:
+            continue
+        for status in msg.status:
+            value = next((kv.value for kv in status.values if kv.key == CPU_KEY), None)
+            try:
+                shares.setdefault(status.name.split(":")[0], []).append(float(value))
+            except (TypeError, ValueError):
+                continue
+    return {name: float(np.mean(v)) for name, v in sorted(shares.items())}
+
+
+def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any], scan) -> LoopHealth:
     state = raw.get(STATE_TOPIC, _Raw())
     command = raw.get(COMMAND_TOPIC, _Raw())
     s_samples, s_stamp, _, s_pub, duplicates = _first_per_sample(state)
@@ -462,7 +491,8 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
         commands_missing=int(s_samples.size - np.count_nonzero(answered)),
         commands_without_state=orphans,
         compute_time_p50_s=c50, compute_time_p99_s=c99, compute_time_max_s=cmax,
-        recorder_missed=missed, recorder_lost=lost, clock=clock, latency_basis=basis)
+        recorder_missed=missed, recorder_lost=lost, cpu_percent=_cpu_percent(scan, raw), clock=clock,
+        latency_basis=basis)
 
 
 def _decode_all(scan: McapScan, r: _Raw | None, topic: str) -> list:
@@ -626,7 +656,7 @@ def analyze_bag(path: str | os.PathLike, progress: Progress | None = None) -> Ba
         metrics = _metrics(signals, mode, warnings)
     except BagFileError as exc:
         raise BagFileError(f"{p}: {exc}") from None
-    loop = _loop_health(raw, statuses, recording)
+    loop = _loop_health(raw, statuses, recording, scan)
     if progress is not None:
         progress(1.0, "done")
     return BagAnalysis(path=str(p), complete=complete, mode=mode, settings=settings,

@@ -6,7 +6,8 @@ Jazzy wheels): a ``diagnostic_msgs/DiagnosticArray`` on the absolute topic
 ``/diagnostics`` (namespaces do not move it, as with ``diagnostic_updater``),
 one status named ``"<node name>: <task>"``, a level (OK / WARN / ERROR), a
 one-line message and key-value pairs with their units in the key
-(``latency_p99_ms``). ``rqt_robot_monitor``, Foxglove's diagnostics panel and
+(``latency_p99_ms``), and always ``cpu_percent``, the process's CPU use since
+the previous report (% of one core). ``rqt_robot_monitor``, Foxglove's diagnostics panel and
 ``bag_recorder`` read it as they read any ROS 2 node's.
 
 Each node passes a function returning a :class:`Report`; :class:`Diagnostics`
@@ -43,23 +44,22 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.clock import Clock, ClockType
-
-from hosm_ros import qos
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Report", "Diagnostics", "Window", "TOPIC", "PERIOD",
-           "worst", "percentile", "count_values", "percentile_values", "publishers_of", "PublisherCheck"]
+           "worst", "CPU_KEY", "percentile", "count_values", "percentile_values", "publishers_of", "PublisherCheck"]
 
-OK = DiagnosticStatus.OK  # b'\x00'
-WARN = DiagnosticStatus.WARN
-ERROR = DiagnosticStatus.ERROR
-STALE = DiagnosticStatus.STALE
+# diagnostic_msgs/DiagnosticStatus levels (byte constants of the message; written out so
+# that this module imports no ROS package until a Diagnostics is made: hosm-analyze reads
+# CPU_KEY and the helpers without rclpy).
+OK, WARN, ERROR, STALE = b"\x00", b"\x01", b"\x02", b"\x03"
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 _RANK = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
 
 TOPIC = "/diagnostics"
 PERIOD = 1.0  # s, steady clock
+# Added to every report: the process's CPU time (all its threads, the middleware's too)
+# since the previous report over the wall time, % of one core.
+CPU_KEY = "cpu_percent"
 
 
 def worst(*levels: bytes) -> bytes:
@@ -116,8 +116,14 @@ class Diagnostics:
 
     def __init__(self, node, task: str, report: Callable[[], Report], hardware_id: str = "",
                  period: float | None = PERIOD):
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        from rclpy.clock import Clock, ClockType
+
+        from hosm_ros import qos
+
         self._node = node
         self._report = report
+        self._array, self._key_value = DiagnosticArray, KeyValue
         self._status = DiagnosticStatus(name=f"{node.get_fully_qualified_name().lstrip('/')}: {task}",
                                         hardware_id=hardware_id)
         self.publisher = node.create_publisher(DiagnosticArray, TOPIC, qos.DIAGNOSTICS)
@@ -126,6 +132,7 @@ class Diagnostics:
         self.published = 0
         self.last: Report | None = None
         self._next = time.monotonic() + PERIOD
+        self._since = (time.monotonic(), time.process_time())  # wall and CPU at the last report
 
     def due(self) -> None:
         """Publish if :data:`PERIOD` s have passed since the previous call that did."""
@@ -142,8 +149,11 @@ class Diagnostics:
             r = Report(ERROR, f"diagnostics report failed: {type(exc).__name__}: {exc}")
         s = self._status
         s.level, s.message = r.level, r.message
-        s.values = [KeyValue(key=str(k), value=_text(v)) for k, v in r.values.items()]
-        msg = DiagnosticArray(status=[s])
+        wall, cpu = time.monotonic(), time.process_time()
+        values = {**r.values, CPU_KEY: 100.0 * (cpu - self._since[1]) / max(wall - self._since[0], 1e-9)}
+        self._since = (wall, cpu)
+        s.values = [self._key_value(key=str(k), value=_text(v)) for k, v in values.items()]
+        msg = self._array(status=[s])
         msg.header.stamp = self._node.get_clock().now().to_msg()
         self.publisher.publish(msg)
         self.published += 1

@@ -15,6 +15,7 @@ import subprocess
 import sys
 
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hosm_ros_msgs.msg import ActuatorState, ControllerStatus, PlantTruth, Reference, ValveCommand
 from rclpy.serialization import serialize_message
 from std_msgs.msg import String
@@ -271,6 +272,14 @@ def holes_bag(path):
                 command(k)
         state(40)  # sent twice
         command(200)  # answers a state the bag does not have
+        # /diagnostics: two reports of each node during the states, one after them (left out).
+        bag.add_topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')
+        for ms, share in ((30, 40.0), (60, 50.0), (150, 99.0)):
+            report = DiagnosticArray(status=[
+                DiagnosticStatus(name=f'{node}: loop', values=[KeyValue(key='rate_hz', value='1000'),
+                                                              KeyValue(key='cpu_percent', value=repr(share * i))])
+                for i, node in ((1, 'controller'), (2, 'plant_simulator'))])
+            bag.add('/diagnostics', t0 + ms * 1_000_000, serialize_message(report), t0 + ms * 1_000_000)
         bag.add_metadata('hosm_ros_recording', recording)
     return path
 
@@ -287,6 +296,7 @@ def test_loop_health_counts_gaps_misses_and_latency(tmp_path):
     assert loop.latency_max_s == pytest.approx(1.5e-3, abs=1e-9)
     assert loop.compute_time_max_s == pytest.approx(99e-6)
     assert (loop.recorder_missed, loop.recorder_lost) == (3, 2)
+    assert loop.cpu_percent == {'controller': 45.0, 'plant_simulator': 90.0}  # the reports during the states
     assert loop.clock == 'system' and loop.period_s == pytest.approx(1e-3)
     assert a.metrics.samples == 95  # states without a command are not samples of the loop
     assert a.recording['stop'] == 'SIGINT'

@@ -22,7 +22,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from hosm_ros.core.errors import ParameterError  # noqa: E402
-from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, Report, Window, worst  # noqa: E402
+from hosm_ros.diagnostics import CPU_KEY, ERROR, OK, STALE, WARN, Diagnostics, Report, Window, worst  # noqa: E402
 from hosm_ros.ros_params import READ_ONLY_REASON, ParamSpec, declare  # noqa: E402
 
 BIN = os.path.dirname(sys.executable)
@@ -63,6 +63,12 @@ def _values(status: DiagnosticStatus) -> dict[str, str]:
 
 
 # -- the shared pieces ------------------------------------------------------------------------
+def test_levels_are_the_message_constants():
+    # Written out in hosm_ros.diagnostics so that it imports no ROS package at load time.
+    assert (OK, WARN, ERROR, STALE) == (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
+                                        DiagnosticStatus.STALE)
+
+
 def test_worst_and_window():
     assert worst() == OK and worst(OK, WARN) == WARN and worst(ERROR, WARN, OK) == ERROR
     w = Window()
@@ -89,8 +95,13 @@ def test_reports_reach_another_node(listener):
         diag.destroy()
         node.destroy_node()
     assert (first.level, first.message, first.hardware_id) == (OK, "fine", "bench 1")
-    assert _values(first) == {"rate_hz": "999.5", "safe": "false", "count": "3"}
-    assert (second.level, second.message, _values(second)) == (WARN, "two late", {"late": "2"})
+    values = _values(first)
+    # Every report carries the process's CPU use (% of one core; this process idles).
+    assert 0.0 <= float(values.pop(CPU_KEY)) < 200.0
+    assert values == {"rate_hz": "999.5", "safe": "false", "count": "3"}
+    values = _values(second)
+    del values[CPU_KEY]
+    assert (second.level, second.message, values) == (WARN, "two late", {"late": "2"})
     # A report that raises is itself reported, with the reason: the node's loop goes on.
     assert third.level == ERROR and "the report function broke" in third.message
 

@@ -224,6 +224,9 @@ def format_report(analyses: list[tuple[str, BagAnalysis]]) -> str:
     for key, label, scale, unit in LOOP_ROWS:
         values = [_cell(getattr(a.loop, key), scale) for _, a in analyses]
         lines.append(_row(f"{label} ({unit})" if unit else label, values, width))
+    for node in sorted({n for _, a in analyses for n in a.loop.cpu_percent}):
+        values = [_cell(a.loop.cpu_percent.get(node), 1.0) for _, a in analyses]
+        lines.append(_row(f"CPU {node} (%)", values, width))
     for basis in sorted({a.loop.latency_basis for _, a in analyses}):
         users = [name for name, a in analyses if a.loop.latency_basis == basis]
         which = "" if len(users) == len(analyses) else f" ({', '.join(users)})"
