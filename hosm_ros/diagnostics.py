@@ -7,7 +7,7 @@ Jazzy wheels): a ``diagnostic_msgs/DiagnosticArray`` on the absolute topic
 one status named ``"<node name>: <task>"``, a level (OK / WARN / ERROR), a
 one-line message and key-value pairs with their units in the key
 (``latency_p99_ms``), and always ``cpu_percent``, the process's CPU use since
-the previous report (% of one core). ``rqt_robot_monitor``, Foxglove's diagnostics panel and
+the previous report (% of one core), and ``report_period_s``, the time since it. ``rqt_robot_monitor``, Foxglove's diagnostics panel and
 ``bag_recorder`` read it as they read any ROS 2 node's.
 
 Each node passes a function returning a :class:`Report`; :class:`Diagnostics`
@@ -46,7 +46,7 @@ from typing import Any, Callable, Mapping
 
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Report", "Diagnostics", "Window", "TOPIC", "PERIOD",
-           "worst", "CPU_KEY", "percentile", "count_values", "percentile_values", "publishers_of", "PublisherCheck"]
+           "worst", "CPU_KEY", "SPAN_KEY", "percentile", "count_values", "percentile_values", "publishers_of", "PublisherCheck"]
 
 # diagnostic_msgs/DiagnosticStatus levels (byte constants of the message; written out so
 # that this module imports no ROS package until a Diagnostics is made: hosm-analyze reads
@@ -60,6 +60,7 @@ PERIOD = 1.0  # s, steady clock
 # Added to every report: the process's CPU time (all its threads, the middleware's too)
 # since the previous report over the wall time, % of one core.
 CPU_KEY = "cpu_percent"
+SPAN_KEY = "report_period_s"  # and the wall time since the previous report, s
 
 
 def worst(*levels: bytes) -> bytes:
@@ -150,7 +151,8 @@ class Diagnostics:
         s = self._status
         s.level, s.message = r.level, r.message
         wall, cpu = time.monotonic(), time.process_time()
-        values = {**r.values, CPU_KEY: 100.0 * (cpu - self._since[1]) / max(wall - self._since[0], 1e-9)}
+        span = max(wall - self._since[0], 1e-9)
+        values = {**r.values, CPU_KEY: 100.0 * (cpu - self._since[1]) / span, SPAN_KEY: span}
         self._since = (wall, cpu)
         s.values = [self._key_value(key=str(k), value=_text(v)) for k, v in values.items()]
         msg = self._array(status=[s])
@@ -166,16 +168,25 @@ class Diagnostics:
 
 
 class Window:
-    """Counts since the previous call, from cumulative counters."""
+    """Counts since the previous call, from cumulative counters, and the time they took."""
 
     def __init__(self):
         self._last: dict[str, int | float] = {}
+        self._at = time.monotonic()
+        self.elapsed = 0.0  # s (steady clock) between the last two calls of delta()
 
     def delta(self, counts: Mapping[str, int | float]) -> dict[str, int | float]:
-        """``counts`` minus their values at the previous call (0 before the first)."""
+        """``counts`` minus their values at the previous call (0 before the first);
+        sets :attr:`elapsed`."""
         out = {k: v - self._last.get(k, 0) for k, v in counts.items()}
         self._last = dict(counts)
+        now = time.monotonic()
+        self.elapsed, self._at = now - self._at, now
         return out
+
+    def rate(self, count: int | float) -> float:
+        """``count`` (from the last :meth:`delta`) per second of :attr:`elapsed`."""
+        return count / self.elapsed if self.elapsed > 0 else 0.0
 
 
 def percentile(sorted_values, q: float) -> float:
@@ -207,6 +218,9 @@ def publishers_of(node, topic: str) -> list[str]:
     (a node with two publishers is listed twice), sorted."""
     return sorted(f"{info.node_namespace.rstrip('/')}/{info.node_name}"
                   for info in node.get_publishers_info_by_topic(topic))
+
+
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"  # rmw's node name of an endpoint whose participant gave none
 
 
 class PublisherCheck:
@@ -244,7 +258,11 @@ class PublisherCheck:
         """The conflict in words: ``other publishers on T: A, B`` (``exclude_self``) or
         ``2 publishers on T: A, B``."""
         head = "other publishers" if self._exclude else f"{len(self.names)} publishers"
-        return f"{head} on {self.topic}: {', '.join(self.names)}"
+        text = f"{head} on {self.topic}: {', '.join(self.names)}"
+        if any(UNKNOWN_NODE in name for name in self.names):
+            text += (f" ({UNKNOWN_NODE}: a writer without a ROS node, or a killed node's until its DDS "
+                     "lease expires)")
+        return text
 
     def check(self) -> list[str]:
         """Look the publishers up now (without this node if ``exclude_self``)."""

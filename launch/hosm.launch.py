@@ -33,7 +33,7 @@ def generate_launch_description():
         package="hosm_ros", executable="plant_simulator", name="plant_simulator", output="screen",
         parameters=[params, {"timing": timing, "duration": duration, "graph_timeout": 60.0,
                              "settle_time": 0.5,
-                             "wait_for_subscribers": PythonExpression(["2 if '", record, "' == 'true' else 1"])}],
+                             "wait_for_subscribers": PythonExpression(["3 if '", record, "' == 'true' else 2"])}],
     )
     return LaunchDescription([
         DeclareLaunchArgument("mode", default_value="siso", description="siso | mimo"),

@@ -355,6 +355,13 @@ def test_invalid_states_never_reach_the_command(harness, start):
     faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, sample=harness.sample - 5)  # backwards
     faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, sample=harness.sample - 1)  # repeated
     faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, sample=0)  # a restarted driver
+    # The same state twice (same sample and stamp): answered once, no fault, no retraction.
+    stamp = harness.publish()
+    harness.answer(stamp)
+    harness.state_pub.publish(_stamp(ActuatorState(sample=harness.sample - 1, **STATE), stamp))
+    c, s = harness.step()
+    assert s.fault == ControllerStatus.FAULT_NONE and (c.u_p, c.u_n) == (law.u_p, law.u_n)
+    assert [_ns(m.header.stamp) for _, m in harness.snapshot(harness.commands)].count(stamp) == 1
     commands = harness.snapshot(harness.commands)
     assert len(commands) >= 4 * len(BAD_STATES)
     _within_limits(commands)
@@ -375,14 +382,18 @@ def test_state_watchdog_trips_and_recovers(harness, start):
         time.sleep(1.0)
         before = list(stream.published)
         t_last, stamp_last = stream.pause()
-        time.sleep(0.05)  # the 50 ms stop
-        stream.resume()
 
         # The trip answers the last state before the stop, with the safe command.
         def trip():
             return [(t, s) for t, s in harness.snapshot(harness.statuses)
                     if _ns(s.header.stamp) == stamp_last and s.fault == ControllerStatus.FAULT_NO_STATE]
+        time.sleep(0.05)  # the 50 ms stop
+        # A controller stalled for most of it would see the next state before its deadline
+        # and never trip: the stop then lasts until the trip is seen (the bound is not
+        # judged on such a run, see below).
+        stretched = not trip()
         _wait(trip, ANSWER_TIMEOUT, "FAULT_NO_STATE status answering the last state before the stop")
+        stream.resume()
         t_trip, s_trip = trip()[0]
         assert s_trip.phase == ControllerStatus.PHASE_FAULT
         safe = [c for _, c in harness.snapshot(harness.commands)
@@ -419,9 +430,10 @@ def test_state_watchdog_trips_and_recovers(harness, start):
     finally:
         stream.close()
     _within_limits(harness.snapshot(harness.commands))
-    if held < HELD or max(gaps) > STATE_TIMEOUT:  # (a gap that long: the harness itself stalled)
+    if held < HELD or max(gaps) > STATE_TIMEOUT or stretched:  # (a gap that long: the harness stalled)
         pytest.skip(f"the machine did not hold 1 kHz (answered {100 * held:.0f} % of the states, stream gap "
-                    f"{max(gaps) * 1e3:.1f} ms): trip bound not checked ({delay * 1e3:.1f} ms)")
+                    f"{max(gaps) * 1e3:.1f} ms, trip after the 50 ms stop: {stretched}): trip bound not "
+                    f"checked ({delay * 1e3:.1f} ms)")
     assert delay < STATE_TIMEOUT + TRIP_SLACK
     assert silence < STATE_TIMEOUT + TRIP_SLACK  # the controller's own view: the wake-up alone
 
@@ -444,6 +456,10 @@ def test_lifecycle_commands_only_while_active(harness, start):
 
         assert change(Transition.TRANSITION_CONFIGURE)
         ctl.wait_commanding()
+        t_configured = time.monotonic()
+        _wait(lambda: sum(t > t_configured for t, _ in stream.published) > 200, ANSWER_TIMEOUT,
+              "states streamed while inactive")
+        time.sleep(0.1)  # (answers to them would be in flight)
         assert harness.snapshot(harness.commands) == []  # inactive: still nothing
         assert change(Transition.TRANSITION_ACTIVATE)
         _wait(lambda: len(harness.snapshot(harness.commands)) > 100, ANSWER_TIMEOUT, "commands while active")

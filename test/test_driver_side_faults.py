@@ -43,6 +43,7 @@ DIAGNOSTICS_WITHIN = 5.0  # s: the 1 Hz report plus discovery of the new publish
 HELD_REAL_TIME = 0.9  # share of the periods closed below which tracking is not judged
 TRACKING_ERROR = 5e-3  # m, after recovery (test_graph.py's real-time bound)
 RECOVERY = 1.5  # s after the first command of the restarted controller: reaching phase and settling
+RECORDER_MATCH = 1.0  # s: the recorder's graph poll (0.5 s) and matching of a new publisher, loaded
 
 
 def _simulator_summary(log):
@@ -241,7 +242,10 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     after = [k for k in sorted(by_sample) if last < k <= first]
     safe_from = next(k for k in after if by_sample[k] == (0.0, 0.0))
     assert (safe_from - last) * T >= COMMAND_TIMEOUT, (last, safe_from)
-    assert all(by_sample[k] == (0.0, 0.0) for k in after if k >= safe_from), 'the safe state did not hold'
+    # Until the restart: `first` is the first command the *recorder* got from the new
+    # controller, which it may match up to RECORDER_MATCH later than the simulator does.
+    held = [k for k in after if safe_from <= k <= first - round(RECORDER_MATCH / T)]
+    assert held and all(by_sample[k] == (0.0, 0.0) for k in held), 'the safe state did not hold'
     assert any(by_sample.get(k, (0.0, 0.0)) != (0.0, 0.0) for k in range(first + 1, first + 100)), \
         'the restarted controller did not take the valves back'
     # The restart: the simulator left the safe state and says so on /diagnostics. (It may

@@ -96,7 +96,8 @@ class CommandWatchdog:
 
     def deadline(self) -> int | None:
         """ns at which the command in force expires (None: safe already)."""
-        return None if self.safe else self.last_ns + self.timeout_ns
+        last = self.last_ns  # once: hold() from another thread may clear it meanwhile
+        return None if self.safe or last is None else last + self.timeout_ns
 
     def expired(self, now_ns: int) -> float | None:
         """Trip if the command in force is older than the timeout at ``now_ns``:

@@ -384,7 +384,7 @@ class BagPlayer(Node):
         d = self._window.delta({"sent": self._sent, "late": self.late, "timeouts": self.lockstep_timeouts})
         values = {"bag": self.path, "position_s": (self._position_ns - self.bag_start) / _NS,
                   "bag_duration_s": (self.bag_end - self.bag_start) / _NS, "rate_factor": self.rate,
-                  "messages_sent": self._sent, "rate_msg_per_s": d["sent"] / PERIOD, "passes": self.passes,
+                  "messages_sent": self._sent, "rate_msg_per_s": self._window.rate(d["sent"]), "passes": self.passes,
                   "late_last_s": d["late"], "late_total": self.late, "max_late_ms": self.max_late * 1e3,
                   "lockstep_timeouts_last_s": d["timeouts"]}
         if d["late"] or d["timeouts"]:

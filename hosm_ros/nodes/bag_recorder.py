@@ -472,7 +472,7 @@ class BagRecorder(Node):
                   "lost_qos": sum(s.lost for s in stats)}
         d = self._window.delta(totals)
         values = {"path": self._path, "messages_total": totals["messages"],
-                  "rate_msg_per_s": d["messages"] / PERIOD, "missed_gaps_total": totals["missed_gaps"],
+                  "rate_msg_per_s": self._window.rate(d["messages"]), "missed_gaps_total": totals["missed_gaps"],
                   "missed_gaps_last_s": d["missed_gaps"], "lost_qos_total": totals["lost_qos"],
                   "lost_qos_last_s": d["lost_qos"], "topics_recorded": len(self._stats),
                   "topics_waiting": " ".join(self._waiting)}

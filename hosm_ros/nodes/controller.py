@@ -35,7 +35,8 @@ Safe command and faults
     ``velocity_max``, pressures in [``pressure_min``, ``pressure_max``]), a state
     ``sample`` not newer than the previous one (taken as the start of a new stream:
     the states counting up from it are valid again, so a restarted driver is
-    followed after one fault), no reference for the instant, a reference value not
+    followed after one fault; the same state again, same sample and stamp, is a
+    duplicate: ignored and counted), no reference for the instant, a reference value not
     finite, a non-finite law output. The safe command answers that state's sample.
     No NaN and nothing beyond +-u_max ever becomes a command.
 
@@ -253,7 +254,7 @@ class Controller(LifecycleNode):
         self._trip_silence = math.nan  # s, since the last state at the watchdog's last trip
         self._fault = ControllerStatus.FAULT_NONE  # of the last command published
         self.counts = {"states": 0, "answered": 0, "safe": 0, "deferred": 0, "missed_states": 0,
-                       **{name: 0 for name in FAULT_NAMES.values()}}
+                       "duplicates": 0, **{name: 0 for name in FAULT_NAMES.values()}}
         self._compute_times: list[float] = []  # s, since the last diagnostics report
         self._loop_log = LoopLogger(self.get_logger(), LOG_PERIOD)
         self._hot: HotSubscriptions | None = None
@@ -388,6 +389,12 @@ class Controller(LifecycleNode):
     # -- states ----------------------------------------------------------------------
     def _on_state(self, msg: ActuatorState) -> None:
         if not self._active:
+            return
+        prev = self._last_state
+        if prev is not None and msg.sample == prev.sample and msg.header.stamp == prev.header.stamp:
+            # The same state again (a middleware duplicate): answered already. Taking it as a
+            # new stream would retract the command in force for nothing.
+            self.counts["duplicates"] += 1
             return
         start = time.perf_counter()
         self._arrival = time.monotonic()

@@ -399,10 +399,12 @@ class HardwareDriver(LifecycleNode):
                                       f"{applied}): safe command written")
 
     def _next_wait(self) -> float:
-        """s to wait on the board: until the watchdog's deadline, at most POLL_MAX."""
+        """s to wait on the board: until the watchdog's deadline, at most POLL_MAX (while
+        active and safe, at most command_timeout: a command arming the watchdog during
+        the wait must still be timed out at its deadline if the board has gone silent)."""
         deadline = self.watchdog.deadline()
         if deadline is None:
-            return POLL_MAX
+            return min(POLL_MAX, self.watchdog.timeout_ns * 1e-9) if self._active else POLL_MAX
         left = (deadline - time.monotonic_ns()) * 1e-9
         return min(max(left, 0.0), POLL_MAX) + 1e-5  # just past the deadline
 
@@ -519,13 +521,14 @@ class HardwareDriver(LifecycleNode):
                   "safe_now": self._output_safe, "watchdog_tripped": wd.tripped,
                   "command_timeout_ms": wd.timeout_ns * 1e-6, "last_trip_silence_ms": wd.silence_last * 1e3,
                   "in_force_sample": self._applied, "command_publishers": ", ".join(publishers) or "none"}
-        if self.command_pubs.conflict:
-            return Report(ERROR, self.command_pubs.describe(), values)
-        if wd.tripped:
-            return Report(ERROR, f"safe state: no command since sample {self._applied} (watchdog, "
-                                 f"{wd.timeout_ns * 1e-6:g} ms)", values)
+        errors = [f"safe state: no command since sample {self._applied} (watchdog, "
+                  f"{wd.timeout_ns * 1e-6:g} ms)"] if wd.tripped else []
         if self._opened and not d["samples"]:
-            return Report(ERROR, f"{lifecycle}: no sample from the board in the last {elapsed:.1f} s", values)
+            errors.append(f"{lifecycle}: no sample from the board in the last {elapsed:.1f} s")
+        if self.command_pubs.conflict:
+            errors.append(self.command_pubs.describe())
+        if errors:
+            return Report(ERROR, "; ".join(errors), values)
         warn = [f"{d[name]} {text}" for name, text in (
             ("watchdog_trips", "watchdog trips"), ("rejected", "rejected"), ("ahead", "ahead"), ("late", "late"),
             ("missing", "missing"), ("overruns", "overruns"), ("daq_gaps", "board gaps"),

@@ -38,13 +38,16 @@ Timing (parameter ``timing``)
         ``realtime_priority`` > 0 puts the node on ``SCHED_FIFO`` (root only):
         on a busy machine a woken normal process may wait milliseconds for a core.
 
-Commands (both timings; :mod:`hosm_ros.drivers.safety`, the rules of
-``hardware_driver`` too): a non-finite voltage or ``|u| > u_max`` is rejected
-and counted, never applied (``/plant/truth`` ``u_p_applied``/``u_n_applied``
-show what the plant got); a command answering a sample not published yet is
-``ahead``, one not newer than the command in force ``ignored``, except a second
-answer to the same sample that is the safe command, which is applied
-(``retracted``: the controller taking its answer back when it faults).
+Commands (:mod:`hosm_ros.drivers.safety`, the rules of ``hardware_driver``
+too): in both timings a non-finite voltage or ``|u| > u_max`` is rejected and
+counted, never applied (``/plant/truth`` ``u_p_applied``/``u_n_applied`` show
+what the plant got), and a command answering a sample not published yet is
+``ahead``. In real time one not newer than the command in force is
+``ignored``, except a second answer to the same sample that is the safe
+command, which is applied (``retracted``: the controller taking its answer back
+when it faults). In lock-step the first valid answer to the awaited sample is
+the period's command and anything else is ``ignored`` (the step is taken once
+the answer is in: there is nothing left to retract).
 
 Diagnostics: ``/diagnostics`` once a second of wall time, status
 ``plant_simulator: loop``, from a steady-clock timer that the loop's waits serve
@@ -440,6 +443,7 @@ class PlantSimulator(Node):
                 # from t_{k-1} + j h, with the newest command received before then,
                 # or the safe command if that one is older than command_timeout.
                 wait_until(t_k - int(h))
+                self._wait(0)  # woken late, the wait took nothing: what arrived is still queued
                 for j in range(substeps):
                     t_j = t_k - T + j * h
                     take_commands(t_j)
@@ -491,11 +495,12 @@ class PlantSimulator(Node):
                   "command_timeout_ms": wd.timeout_ns * 1e-6,
                   "last_trip_silence_ms": wd.silence_last * 1e3, "in_force_sample": self._in_force,
                   "command_publishers": ", ".join(publishers) or "none"}
+        errors = [f"safe state: no command since sample {self._in_force} (watchdog, "
+                  f"{wd.timeout_ns * 1e-6:g} ms)"] if wd.tripped else []
         if self.command_pubs.conflict:
-            return Report(ERROR, self.command_pubs.describe(), values)
-        if wd.tripped:
-            return Report(ERROR, f"safe state: no command since sample {self._in_force} (watchdog, "
-                                 f"{wd.timeout_ns * 1e-6:g} ms)", values)
+            errors.append(self.command_pubs.describe())
+        if errors:
+            return Report(ERROR, "; ".join(errors), values)
         warn = [f"{d[name]} {text}" for name, text in (
             ("watchdog_trips", "watchdog trips"), ("rejected", "rejected"), ("ahead", "ahead"),
             ("late", "late"), ("missing", "missing"), ("skipped", "skipped samples")) if d[name]]

@@ -34,7 +34,7 @@ Timing
         reference, holding the start position, from the simulator's first sample.
 
 ``/diagnostics`` once a second (status ``reference: trajectory``): samples
-published, how far ahead the newest went out (WARN below half the look-ahead
+published, how far ahead the newest went out (WARN below ``LATE_AHEAD``, 10 ms,
 in real time), where the task is.
 
 The ``/reference`` QoS keeps the last 200 samples for late subscribers
@@ -52,13 +52,16 @@ from rclpy.node import Node
 from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
-from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
+from hosm_ros.diagnostics import OK, WARN, Diagnostics, Report, Window
 from hosm_ros.nodes.spinning import HotSubscriptions, run_node
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "reference"
 PUBLISH_PERIOD = 0.02  # s, real time: wall timer publishing the look-ahead (bursts of 20 at 1 kHz)
 LOOKAHEAD_SHARE = 0.75  # the look-ahead may use this share of the /reference queue
+# s: real time, the newest sample published less than this ahead of now is a WARN (the
+# timer runs PUBLISH_PERIOD late already; the controller needs the sample before its state)
+LATE_AHEAD = PUBLISH_PERIOD / 2
 
 _D = TrajectoryParams()
 SPECS = [
@@ -187,19 +190,19 @@ class ReferenceNode(Node):
 
     # -- diagnostics -----------------------------------------------------------------
     def _report(self) -> Report:
-        """/diagnostics: how far ahead the newest sample went out (WARN below half the
-        look-ahead in real time: the controller may find no reference in time), the
-        samples published, where the task is."""
+        """/diagnostics: how far ahead the newest sample went out (WARN below
+        LATE_AHEAD in real time: the controller may soon find no reference in time),
+        the samples published, where the task is."""
         d = self._window.delta({"published": self._next})
         ahead_ms = float("nan")
         if self._next > 0 and not self.lockstep:
             ahead_ms = ((self._start_ns + (self._next - 1) * self.period_ns) - time.time_ns()) * 1e-6
         task = ("waiting for the first state sample" if self.delay is None
                 else f"task from reference sample {self.delay}")
-        values = {"samples_published": self._next, "rate_hz": d["published"] / PERIOD,
+        values = {"samples_published": self._next, "rate_hz": self._window.rate(d["published"]),
                   "lookahead_ms": self.lookahead_ns * 1e-6, "ahead_ms": ahead_ms,
                   "task_duration_s": self.trajectory.duration, "task": task}
-        if not self.lockstep and ahead_ms < 0.5 * self.lookahead_ns * 1e-6:
+        if not self.lockstep and ahead_ms < LATE_AHEAD * 1e3:
             return Report(WARN, f"publishing late: the newest sample is {ahead_ms:.1f} ms ahead "
                                 f"(look-ahead {self.lookahead_ns * 1e-6:g} ms)", values)
         return Report(OK, task, values)
