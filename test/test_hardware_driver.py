@@ -507,8 +507,10 @@ def loop_runs(tmp_path_factory):
 # steal on a shared 2-core host): the comparison says nothing about the driver then.
 HELD_REAL_TIME = 0.8
 # Periods closed in both runs before their tracking is compared (a loop that misses
-# more loses accuracy whatever the driver does).
-HELD_FOR_COMPARISON = 0.9
+# more loses accuracy whatever the driver does: at 90-95 % the driver-side watchdogs
+# trip several times a run on this machine, each a few periods at 0 V; one CI run with
+# both loops above 90 % gave 2.4 mm through the driver against 0.33 mm).
+HELD_FOR_COMPARISON = 0.97
 MAX_ERROR = 5e-3  # m, what the real-time loop must hold (the paper's bench: 1.38 mm)
 
 

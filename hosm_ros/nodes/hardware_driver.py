@@ -361,7 +361,10 @@ class HardwareDriver(LifecycleNode):
                                       u_max=u_max, safe_now=self._output_safe)
             if verdict == APPLIED or verdict == RETRACTED:
                 seq = self._seq_of.get(msg.sample, self._last_seq - (published - msg.sample))
-                self._write(RawCommand(seq, self.calibration.command_to_counts(msg.u_p, msg.u_n)))
+                counts = self.calibration.command_to_counts(msg.u_p, msg.u_n)
+                # A retraction is the safe command: flagged so, the board does not take it
+                # for a second ordinary answer to the sample.
+                self._write(RawCommand(seq, counts, FLAG_SAFE) if verdict == RETRACTED else RawCommand(seq, counts))
                 silence = self.watchdog.command(time.monotonic_ns())  # under the lock: the watchdog's clock
                 self._output_safe = msg.u_p == 0.0 and msg.u_n == 0.0
                 if verdict == APPLIED:
