@@ -1,6 +1,6 @@
 # hosm_ros parameters: one section per node, in the --params-file format.
 #
-# Every parameter of every node, with its default; the unit and the allowed range in
+# Every parameter of every node (bag_player's are per replay: docs/replay.md), with its default; the unit and the allowed range in
 # the comment. The nodes declare each parameter once (SPECS in hosm_ros/nodes/*.py,
 # with description and range); test/test_nodes.py checks that this file agrees with
 # those tables. Used by hosm-bringup (--params) and by hand:
@@ -83,3 +83,16 @@ bag_recorder:
              /diagnostics, /clock]  # recorded as soon as each has a publisher
     settings: "{}"              # JSON object of the run's settings, stored in the bag
     queue_depth: 1000           # messages, keep-last depth of each subscription (1 .. 100000)
+
+hardware_driver:              # instead of plant_simulator, on a bench (docs/hardware-contract.md)
+  ros__parameters:
+    backend: udp                # I/O backend of the board (udp: fake_daq or a board speaking its datagrams)
+    daq_address: 127.0.0.1      # IPv4 address of the board
+    daq_port: 61100             # UDP port the board receives commands on and sends from (1 .. 65535)
+    local_port: 61101           # UDP port the driver receives samples on (1 .. 65535)
+    calibration_file: calibration_default.yaml  # sensor volts to SI, command volts to DAC counts
+    command_timeout: 0.005      # s, watchdog: no command for longer -> safe command 0 V; > sampling_period (1e-4 .. 10), settable at run time
+    sampling_period: 0.001      # s, the board's sampling period T (1e-5 .. 0.1)
+    u_max: 10.0                 # V, commands above (or not finite) are rejected, never written (0.1 .. 100); settable at run time
+    realtime_priority: 0        # SCHED_FIFO priority of its threads (1 .. 98); 0 = normal scheduling
+    autostart: true             # configure + activate at start; false: unconfigured until ~/change_state

@@ -203,7 +203,8 @@ def test_paper_table_forced_starts(graph, ros_env, tmp_path):
 
 
 # -- parameter tables -------------------------------------------------------------------------
-NODE_MODULES = ["plant_simulator", "controller", "reference"] + (["bag_recorder"] if HAS_RECORDER else [])
+NODE_MODULES = ["plant_simulator", "controller", "reference", "hardware_driver"] + (
+    ["bag_recorder"] if HAS_RECORDER else [])
 
 
 def _specs(name):
