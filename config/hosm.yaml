@@ -1,9 +1,10 @@
 # hosm_ros parameters: one section per node, in the --params-file format.
 #
-# Every parameter of every node (bag_player's are per replay: docs/replay.md), with its default; the unit and the allowed range in
-# the comment. The nodes declare each parameter once (SPECS in hosm_ros/nodes/*.py,
-# with description and range); test/test_nodes.py checks that this file agrees with
-# those tables. Used by hosm-bringup (--params) and by hand:
+# Every parameter of every node (bag_player's are per replay: docs/replay.md), with its
+# default; the unit and the allowed range in the comment. The nodes declare each
+# parameter once (SPECS in hosm_ros/nodes/*.py, with description and range);
+# test/test_nodes.py checks that this file agrees with those tables. Used by
+# hosm-bringup (--params) and by hand:
 #   plant_simulator --ros-args --params-file config/hosm.yaml -p timing:=lockstep
 # hosm-bringup sets on top of it: timing, duration, seed, mass_factor and the
 # start-up waits of plant_simulator, mode of controller, path and settings of
