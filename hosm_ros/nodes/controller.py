@@ -271,7 +271,6 @@ class Controller(LifecycleNode):
             log.warn(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
 
         self._window = Window()
-        self._reported_at = time.monotonic()
         # Other publishers on the command topic than this node: a second controller, a foreign node.
         self._command_pubs = PublisherCheck(self, self.resolve_topic_name(COMMAND_TOPIC), exclude_self=True)
         self.diagnostics = Diagnostics(self, "loop", self._report)
@@ -530,7 +529,6 @@ class Controller(LifecycleNode):
     # -- diagnostics -----------------------------------------------------------------------
     def _report(self) -> Report:
         now = time.monotonic()
-        elapsed, self._reported_at = now - self._reported_at, now
         d = self._window.delta(self.counts)
         times, self._compute_times = self._compute_times, []
         lifecycle = state_label(self)
@@ -540,7 +538,7 @@ class Controller(LifecycleNode):
             "lifecycle_state": lifecycle,
             "mode": self.params.mode,
             "fault": "none" if self._fault == ControllerStatus.FAULT_NONE else FAULT_NAMES[self._fault],
-            "state_rate_hz": d["states"] / elapsed if elapsed > 0 else 0.0,
+            "state_rate_hz": self._window.rate(d["states"]),
             "answered": c["answered"], "answered_last_second": d["answered"],
             "safe_commands": c["safe"], "safe_commands_last_second": d["safe"],
             "missed_states": c["missed_states"], "missed_states_last_second": d["missed_states"],

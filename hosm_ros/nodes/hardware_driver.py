@@ -211,7 +211,6 @@ class HardwareDriver(LifecycleNode):
             ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
         self.command_pubs = PublisherCheck(self, self.command_sub.topic_name)
         self._window = Window()
-        self._reported = time.monotonic()
         self.diagnostics = Diagnostics(self, "loop", self._report, hardware_id=self.backend.describe())
 
     def _warn(self, key: str, text) -> None:
@@ -507,8 +506,6 @@ class HardwareDriver(LifecycleNode):
         /actuator/command; WARN on a trip, rejected, early, late or missing commands,
         overruns, board gaps or out-of-range readings in the last second, or commands
         arriving while not active; OK otherwise."""
-        now = time.monotonic()
-        elapsed, self._reported = max(now - self._reported, 1e-9), now
         c, wd = self.counts, self.watchdog
         totals = {**c, "watchdog_trips": wd.trips}
         d = self._window.delta(totals)
@@ -516,7 +513,7 @@ class HardwareDriver(LifecycleNode):
         cmd, self._window_cmd = self._window_cmd, []
         publishers = self.command_pubs.check()
         lifecycle = state_label(self)
-        values = {"lifecycle_state": lifecycle, "rate_hz": d["samples"] / elapsed,
+        values = {"lifecycle_state": lifecycle, "rate_hz": self._window.rate(d["samples"]),
                   **count_values(totals, d, ("samples", "applied", "late", "missing", "rejected", "ahead",
                                              "ignored", "retracted", INACTIVE, "watchdog_trips", "overruns",
                                              "daq_gaps", "out_of_range")),
@@ -527,7 +524,7 @@ class HardwareDriver(LifecycleNode):
         errors = [f"safe state: no command since sample {self._applied} (watchdog, "
                   f"{wd.timeout_ns * 1e-6:g} ms)"] if wd.tripped else []
         if self._opened and not d["samples"]:
-            errors.append(f"{lifecycle}: no sample from the board in the last {elapsed:.1f} s")
+            errors.append(f"{lifecycle}: no sample from the board in the last {self._window.elapsed:.1f} s")
         if self.command_pubs.conflict:
             errors.append(self.command_pubs.describe())
         if errors:

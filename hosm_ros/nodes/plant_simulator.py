@@ -221,7 +221,6 @@ class PlantSimulator(Node):
         self._wall_start = time.monotonic()
         self._wall_end: float | None = None
         self._window = Window()
-        self._reported = time.monotonic()
         self.diagnostics = Diagnostics(self, "loop", self._report, hardware_id="simulated bench")
 
     def _check_command_timeout(self, value: float) -> None:
@@ -479,15 +478,13 @@ class PlantSimulator(Node):
         """/diagnostics: ERROR while the watchdog holds the safe state (commands stopped)
         or with more than one publisher on /actuator/command; WARN on a trip, a rejected,
         early, late or missing command or a skipped sample in the last second."""
-        now = time.monotonic()
-        elapsed, self._reported = max(now - self._reported, 1e-9), now
         c, wd = self.counts, self.watchdog
         totals = {**c, "published": self._steps - c["skipped"], "applied": c["answered"] + c["late"],
                   "watchdog_trips": wd.trips}
         d = self._window.delta(totals)
         latency, self._window_latency = self._window_latency, []
         publishers = self.command_pubs.check()
-        values = {"timing": self.timing, "rate_hz": d["published"] / elapsed,
+        values = {"timing": self.timing, "rate_hz": self._window.rate(d["published"]),
                   **count_values(totals, d, ("published", "applied", "late", "missing", "rejected", "ahead",
                                              "ignored", "retracted", "watchdog_trips", "skipped")),
                   **percentile_values("command_latency", latency),
