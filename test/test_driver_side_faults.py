@@ -42,7 +42,7 @@ SIM_SAFE_BOUND = COMMAND_TIMEOUT + T
 DIAGNOSTICS_WITHIN = 5.0  # s: the 1 Hz report plus discovery of the new publisher on a busy machine
 HELD_REAL_TIME = 0.9  # share of the periods closed below which tracking is not judged
 TRACKING_ERROR = 5e-3  # m, after recovery (test_graph.py's real-time bound)
-RECOVERY = 1.5  # s after the first command of the restarted controller: reaching phase and settling
+RECOVERY = 1.5  # s after the restarted controller's first law output: reaching phase and settling
 RECORDER_MATCH = 1.0  # s: the recorder's graph poll (0.5 s) and matching of a new publisher, loaded
 
 
@@ -167,7 +167,10 @@ def _simulator(tmp, env, *params, name='plant_simulator'):
 # --- (a) kill the controller --------------------------------------------------------------------
 
 KILL_AFTER = r'progress sample=([3-9]\d{3}|\d{5,})\b'  # 3 s: in the middle rest at +125 mm
-AFTER_RESUME = 3.0  # s of run after the restarted controller's first command
+AFTER_RESUME = 4.0  # s of run after the restarted controller's first command
+# The restarted controller answers with the safe command (FAULT_NO_REFERENCE) until its
+# /reference subscription has matched: measured up to 1.6 s after its first answer here.
+MIN_TAIL = 0.5  # s of law output after RECOVERY for the tracking to be judged
 
 
 def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_path):
@@ -208,7 +211,8 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     assert 'Traceback' not in restarted.log, restarted.log
     s = _simulator_summary(sim.log)
     print(f'\nplant_simulator {s["text"]}\ncontroller dead for {dead:.1f} s')
-    data = read_bag(bag, ['/actuator/command', '/plant/truth', '/reference', '/diagnostics'])
+    data = read_bag(bag, ['/actuator/command', '/plant/truth', '/reference', '/diagnostics',
+                          '/controller/status'])
     commands, truth = data['/actuator/command'], data['/plant/truth']
 
     # Nothing out of range was commanded, nothing out of range or non-finite reached the plant.
@@ -246,7 +250,10 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # controller, which it may match up to RECORDER_MATCH later than the simulator does.
     held = [k for k in after if safe_from <= k <= first - round(RECORDER_MATCH / T)]
     assert held and all(by_sample[k] == (0.0, 0.0) for k in held), 'the safe state did not hold'
-    assert any(by_sample.get(k, (0.0, 0.0)) != (0.0, 0.0) for k in range(first + 1, first + 100)), \
+    # The restarted controller's law takes the valves back (its first answers are safe ones
+    # until its reference subscription has matched).
+    law_from = next(st.sample for st in data['/controller/status'] if st.sample >= first and st.fault == 0)
+    assert any(by_sample.get(k, (0.0, 0.0)) != (0.0, 0.0) for k in range(law_from + 1, law_from + 100)), \
         'the restarted controller did not take the valves back'
     # The restart: the simulator left the safe state and says so on /diagnostics. (It may
     # still report ERROR: the killed controller's publisher stays in the graph until its
@@ -257,14 +264,17 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
 
     # Tracking after the restart, gated on the machine having held 1 kHz then.
     reference = {_stamp(r): r.position for r in data['/reference']}
-    start = first + round(RECOVERY / T)
+    start = law_from + round(RECOVERY / T)
     tail = [g for g in truth if g.sample >= start]
+    if len(tail) * T < MIN_TAIL:
+        pytest.skip(f'the restarted controller got its references {(law_from - first) * T:.1f} s after its first '
+                    f'answer: {len(tail) * T:.2f} s of run left after its recovery, tracking not judged')
     answered = len({c.sample for c in commands if c.sample >= start}) / max(len(tail), 1)
     errors = [abs(g.position - reference[_stamp(g)]) for g in tail if _stamp(g) in reference]
     assert len(errors) > 0.9 * len(tail)
     error = max(errors)
     print(f'after the restart: {100 * answered:.0f} % of the periods answered, max |error| '
-          f'{error * 1e3:.2f} mm from {RECOVERY:g} s after the first command')
+          f'{error * 1e3:.2f} mm from {RECOVERY:g} s after its first law output')
     if answered < HELD_REAL_TIME:
         pytest.skip(f'the machine did not hold 1 kHz after the restart ({100 * answered:.0f} % of the periods '
                     f'answered): tracking not judged')
