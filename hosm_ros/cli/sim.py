@@ -25,6 +25,7 @@ from ..core.gains import load_gain_table
 from ..core.plant import PlantParams
 from ..core.trajectory import Trajectory, TrajectoryParams
 from ..paths import config_file
+from .plant_options import add_plant_arguments, plant_fields
 
 __all__ = ["main", "build_parser", "setup_from_args", "format_table", "PAPER"]
 
@@ -62,13 +63,7 @@ def gains_path(name: str) -> str:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hosm-sim", description=__doc__.split("\n")[0])
     ap.add_argument("--mode", choices=("siso", "mimo"), default="siso", help="controller, eqs 31-32 or 34-42")
-    ap.add_argument("--mass", type=float, default=32.0, help="moving mass, kg (Table 1: 17-47)")
-    ap.add_argument("--friction", type=float, default=1.0, help="dry friction multiplier (Table 1: 0.1-1.9)")
-    ap.add_argument("--viscous", type=float, default=1.0, help="viscous friction multiplier (Table 1: 0.8-1.2)")
-    ap.add_argument("--phi", type=float, default=1.0, help="phi(p) multiplier of the true flow (Table 1: 0.8-1.2)")
-    ap.add_argument("--psi", type=float, default=1.0, help="psi(p, u) multiplier of the true flow (Table 1: 0.85-1.15)")
-    ap.add_argument("--noise", choices=("on", "off"), default="on", help="sensor noise")
-    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    add_plant_arguments(ap)
     ap.add_argument("--duration", type=float, default=None, help="s, default one Figure 2 cycle")
     ap.add_argument("--gains", default="default", help="gain table: preset name or CSV path")
     ap.add_argument("--force", action="store_true", help="accept a gain table the sampled loop cannot hold")
@@ -76,7 +71,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--alpha1", type=float, default=None, help="m/s^3, MIMO position gain (default 150)")
     ap.add_argument("--alpha2", type=float, default=None, help="Pa/s, MIMO pressure gain (default 4e5)")
     ap.add_argument("--acceleration", choices=ACCELERATION_SOURCES, default="derivative", help="sigma_ddot source")
-    ap.add_argument("--valve-bandwidth", type=float, default=None, help="Hz, valve lag; 0 = none (the paper's model)")
     ap.add_argument("--delay", type=int, default=0, help="samples: apply each command that many periods late")
     ap.add_argument("--plot", metavar="FILE", help="write the paper's figures to a PNG")
     ap.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -85,17 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def setup_from_args(args: argparse.Namespace):
     """Plant, controller and trajectory parameters from parsed arguments."""
-    plant = PlantParams(
-        mass_factor=args.mass / PlantParams.mass_nominal,
-        dry_friction_factor=args.friction,
-        viscous_factor=args.viscous,
-        phi_factor=args.phi,
-        psi_factor=args.psi,
-        noise=args.noise == "on",
-        seed=args.seed,
-    )
-    if args.valve_bandwidth is not None:
-        plant = replace(plant, valve_bandwidth=args.valve_bandwidth)
+    plant = PlantParams(**plant_fields(args))
     ctrl = ControllerParams(mode=args.mode, acceleration_source=args.acceleration, force_table=args.force)
     for name, value in (("alpha", args.alpha), ("alpha_1", args.alpha1), ("alpha_2", args.alpha2)):
         if value is not None:

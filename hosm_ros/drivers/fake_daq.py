@@ -65,6 +65,7 @@ from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.drivers.calibration import Calibration, load_calibration
 from hosm_ros.drivers.udp import DaqSocket, RawCommand, RawSample
+from hosm_ros.cli.plant_options import OPTION_OF_FIELD, add_plant_arguments, plant_fields
 from hosm_ros.paths import config_file
 
 __all__ = ["main", "build_parser", "FakeDaq", "DaqStats", "set_realtime_priority"]
@@ -334,16 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="when the plant starts moving: at the first ordinary command, or at once")
     ap.add_argument("--watchdog", type=float, default=0.0,
                     help="s without any command after which the board applies 0 V itself (0: never)")
-    ap.add_argument("--mass", type=float, default=d.mass_nominal, help="moving mass, kg (Table 1: 17-47)")
-    ap.add_argument("--friction", type=float, default=1.0, help="dry friction multiplier (Table 1: 0.1-1.9)")
-    ap.add_argument("--viscous", type=float, default=1.0, help="viscous friction multiplier (Table 1: 0.8-1.2)")
-    ap.add_argument("--phi", type=float, default=1.0, help="phi(p) multiplier of the true flow (Table 1: 0.8-1.2)")
-    ap.add_argument("--psi", type=float, default=1.0,
-                    help="psi(p, u) multiplier of the true flow (Table 1: 0.85-1.15)")
-    ap.add_argument("--noise", choices=("on", "off"), default="on", help="sensor noise")
-    ap.add_argument("--seed", type=int, default=d.seed, help="sensor noise seed")
-    ap.add_argument("--valve-bandwidth", type=float, default=d.valve_bandwidth,
-                    help="Hz, second-order valve lag (0: none, the paper's model)")
+    add_plant_arguments(ap)
     ap.add_argument("--y0", type=float, default=d.y0, help="m, initial position (0 = mid-stroke)")
     ap.add_argument("--p-p0", type=float, default=d.p_p0, help="Pa, initial chamber-P pressure, absolute")
     ap.add_argument("--realtime-priority", type=int, default=0,
@@ -378,25 +370,12 @@ def _plant_params(args: argparse.Namespace) -> PlantParams:
             raise ParameterError(f"--{option}", f"must be {'> 0' if option == 'period' else '>= 0'} s, "
                                                 f"got {value!r}")
     try:
-        return PlantParams(
-            mass_factor=args.mass / PlantParams.mass_nominal,
-            dry_friction_factor=args.friction,
-            viscous_factor=args.viscous,
-            phi_factor=args.phi,
-            psi_factor=args.psi,
-            noise=args.noise == "on",
-            seed=args.seed,
-            valve_bandwidth=args.valve_bandwidth,
-            y0=args.y0,
-            p_p0=args.p_p0,
-            sampling_period=args.period,
-            substeps=args.substeps,
-        )
+        return PlantParams(**plant_fields(args), y0=args.y0, p_p0=args.p_p0, sampling_period=args.period,
+                           substeps=args.substeps)
     except ParameterError as exc:
-        option = {"mass_factor": "mass", "dry_friction_factor": "friction", "viscous_factor": "viscous",
-                  "phi_factor": "phi", "psi_factor": "psi", "valve_bandwidth": "valve-bandwidth",
-                  "p_p0": "p-p0", "sampling_period": "period"}.get(exc.name, exc.name)
-        raise ParameterError(f"--{option}", exc.message) from None
+        option = {**OPTION_OF_FIELD, "y0": "--y0", "p_p0": "--p-p0", "sampling_period": "--period",
+                  "substeps": "--substeps"}.get(exc.name, f"--{exc.name}")
+        raise ParameterError(option, exc.message) from None
 
 
 def _format(summary: dict) -> str:

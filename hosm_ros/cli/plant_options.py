@@ -1,0 +1,40 @@
+"""The plant options ``hosm-sim`` and ``fake_daq`` share: Table 1 multipliers, sensors, valve lag.
+
+One definition, so that ``fake_daq --mass 17 --friction 1.9`` is the plant of
+``hosm-sim --mass 17 --friction 1.9`` (the driver-vs-simulator comparison relies on it).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from ..core.plant import PlantParams
+
+__all__ = ["add_plant_arguments", "plant_fields", "OPTION_OF_FIELD"]
+
+# PlantParams field -> the option that sets it (for error messages naming the option).
+OPTION_OF_FIELD = {"mass_factor": "--mass", "dry_friction_factor": "--friction", "viscous_factor": "--viscous",
+                   "phi_factor": "--phi", "psi_factor": "--psi", "valve_bandwidth": "--valve-bandwidth",
+                   "seed": "--seed"}
+
+
+def add_plant_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--mass --friction --viscous --phi --psi --noise --seed --valve-bandwidth``."""
+    d = PlantParams()
+    ap.add_argument("--mass", type=float, default=d.mass_nominal, help="moving mass, kg (Table 1: 17-47)")
+    ap.add_argument("--friction", type=float, default=1.0, help="dry friction multiplier (Table 1: 0.1-1.9)")
+    ap.add_argument("--viscous", type=float, default=1.0, help="viscous friction multiplier (Table 1: 0.8-1.2)")
+    ap.add_argument("--phi", type=float, default=1.0, help="phi(p) multiplier of the true flow (Table 1: 0.8-1.2)")
+    ap.add_argument("--psi", type=float, default=1.0,
+                    help="psi(p, u) multiplier of the true flow (Table 1: 0.85-1.15)")
+    ap.add_argument("--noise", choices=("on", "off"), default="on", help="sensor noise")
+    ap.add_argument("--seed", type=int, default=d.seed, help="sensor noise seed")
+    ap.add_argument("--valve-bandwidth", type=float, default=d.valve_bandwidth,
+                    help="Hz, second-order valve lag (0: none, the paper's model)")
+
+
+def plant_fields(args: argparse.Namespace) -> dict:
+    """The :class:`PlantParams` fields those options set."""
+    return {"mass_factor": args.mass / PlantParams.mass_nominal, "dry_friction_factor": args.friction,
+            "viscous_factor": args.viscous, "phi_factor": args.phi, "psi_factor": args.psi,
+            "noise": args.noise == "on", "seed": args.seed, "valve_bandwidth": args.valve_bandwidth}
