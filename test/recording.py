@@ -1,5 +1,8 @@
-"""A ``bag_recorder`` process for the recorder tests (test_bag_recorder, test_bag_directory,
-test_bag_tools): started as a user starts it, its log (stdout + stderr) in a file."""
+"""What the recording tests share: a ``bag_recorder`` process (test_bag_recorder,
+test_bag_directory, test_bag_tools), started as a user starts it, its log (stdout +
+stderr) in a file; and the hosm topics with their types as the tests write them into
+bags (test_analyze, test_bag_player), spelled out here independently of
+``hosm_ros.analysis.EXPECTED_TYPES``, which the analysis checks them against."""
 
 import os
 import resource
@@ -12,6 +15,13 @@ from pathlib import Path
 RECORDER = Path(sys.prefix) / 'bin' / 'bag_recorder'
 MATCH_TIMEOUT = 30.0  # s: recorder start (~1-2 s) and its 0.5 s graph poll on a busy 2-core machine
 STOP_TIMEOUT = 20.0  # s, SIGINT/SIGTERM to exit
+TYPES = {
+    '/actuator/state': 'hosm_ros_msgs/msg/ActuatorState',
+    '/reference': 'hosm_ros_msgs/msg/Reference',
+    '/actuator/command': 'hosm_ros_msgs/msg/ValveCommand',
+    '/controller/status': 'hosm_ros_msgs/msg/ControllerStatus',
+    '/plant/truth': 'hosm_ros_msgs/msg/PlantTruth',
+}
 
 
 class Recorder:

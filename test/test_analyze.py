@@ -30,16 +30,10 @@ from hosm_ros.core.gains import load_gain_table
 from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams
 from hosm_ros.plotting import FIGURES
+from recording import TYPES
 
 NS = 1_000_000_000
 DURATION = 2.5  # s: the first rest, the first move and the start of the second rest
-TYPES = {
-    '/actuator/state': 'hosm_ros_msgs/msg/ActuatorState',
-    '/reference': 'hosm_ros_msgs/msg/Reference',
-    '/actuator/command': 'hosm_ros_msgs/msg/ValveCommand',
-    '/controller/status': 'hosm_ros_msgs/msg/ControllerStatus',
-    '/plant/truth': 'hosm_ros_msgs/msg/PlantTruth',
-}
 # Receive time at the recorder after the stamp, ns (a command 0.4 ms after its state).
 DELAY = {'/reference': 0, '/actuator/state': 100_000, '/plant/truth': 120_000,
          '/actuator/command': 400_000, '/controller/status': 450_000}

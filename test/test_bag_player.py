@@ -38,6 +38,7 @@ from hosm_ros.core.nominal import fit_nominal_model
 from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams
 from hosm_ros.nodes.bag_player import DEFAULT_DEPTH, UNKNOWN_DEPTH, parse_remap, qos_from_offers
+from recording import TYPES
 
 NS = 1_000_000_000
 T0 = 5 * NS  # ns, stamp of sample 0 (simulated time, as a lock-step bag has)
@@ -47,13 +48,6 @@ PLAYER = [sys.executable, '-m', 'hosm_ros.nodes.bag_player']
 PY = sys.executable
 MATCH_TIMEOUT = 30.0
 END_TIMEOUT = 60.0
-TYPES = {
-    '/actuator/state': 'hosm_ros_msgs/msg/ActuatorState',
-    '/reference': 'hosm_ros_msgs/msg/Reference',
-    '/actuator/command': 'hosm_ros_msgs/msg/ValveCommand',
-    '/controller/status': 'hosm_ros_msgs/msg/ControllerStatus',
-    '/plant/truth': 'hosm_ros_msgs/msg/PlantTruth',
-}
 
 
 def bag_qos(profile, history='keep_last'):

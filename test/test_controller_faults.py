@@ -74,6 +74,9 @@ _COUNTER = itertools.count()
 # the law stays in the reaching phase with a constant, unsaturated output.
 STATE = dict(position=-0.124, velocity=0.0, pressure_p=2.85e5, pressure_n=2.6e5)
 REF = dict(position=-0.125, pressure_p=2.85e5)
+# The same state mirrored about the reference: S0 changes sign, so the law leaves the
+# reaching phase (a recovery that did not restart the algorithm would show).
+MIRRORED = dict(position=2 * REF["position"] - STATE["position"])
 FAULT = {v: k for k, v in vars(ControllerStatus).items() if k.startswith("FAULT_") and isinstance(v, int)}
 
 
@@ -200,8 +203,9 @@ class Stream:
     """The harness's states at 1 kHz from a thread (absolute deadlines, no catch-up
     bursts), pausable; records each sample's publication time."""
 
-    def __init__(self, harness: Harness):
+    def __init__(self, harness: Harness, alternate: bool = False):
         self.h = harness
+        self.alternate = alternate  # every other state MIRRORED: the law leaves the reaching phase
         self.published: list[tuple[float, int]] = []  # (time.monotonic() before publishing, stamp ns)
         self._run = threading.Event()
         self._idle = threading.Event()  # set by the loop while it does not publish
@@ -218,7 +222,8 @@ class Stream:
             base, k = time.monotonic(), 0
             while self._run.is_set() and not self._stop:
                 t = time.monotonic()  # before: the controller cannot have the state earlier
-                self.published.append((t, self.h.publish()))
+                fields = MIRRORED if self.alternate and len(self.published) % 2 else {}
+                self.published.append((t, self.h.publish(**fields)))
                 k += 1
                 late = time.monotonic() - (base + k * T)
                 if late > 3 * T:  # descheduled: go on from now rather than in a burst
@@ -338,8 +343,12 @@ def test_invalid_states_never_reach_the_command(harness, start):
     assert s.fault == ControllerStatus.FAULT_NONE and s.phase == PHASE_REACHING
     assert (c.u_p, c.u_n) == (law.u_p, law.u_n)
 
-    def faults_then_recovers(expected, sample=None, **fields):
-        c, s = harness.step(sample, **fields)
+    def faults_then_recovers(expected, sample=None, back=None, **fields):
+        """``back``: the faulty state's ``sample`` that many below the next one."""
+        harness.step(**MIRRORED)
+        c, s = harness.step()
+        assert s.phase == ControllerStatus.PHASE_CONVERGING  # out of the reaching phase before the fault
+        c, s = harness.step(harness.sample - back if back is not None else sample, **fields)
         assert (c.sample, s.sample) == (harness.sample - 1, harness.sample - 1)
         assert (c.u_p, c.u_n) == (0.0, 0.0), (fields, c)
         assert s.phase == ControllerStatus.PHASE_FAULT and s.fault == expected, (fields, FAULT[s.fault])
@@ -352,8 +361,8 @@ def test_invalid_states_never_reach_the_command(harness, start):
 
     for field, value in BAD_STATES:
         faults_then_recovers(ControllerStatus.FAULT_INVALID_STATE, **{field: value})
-    faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, sample=harness.sample - 5)  # backwards
-    faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, sample=harness.sample - 1)  # repeated
+    faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, back=5)  # backwards
+    faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, back=1)  # repeated
     faults_then_recovers(ControllerStatus.FAULT_SAMPLE_ORDER, sample=0)  # a restarted driver
     # The same state twice (same sample and stamp): answered once, no fault, no retraction.
     stamp = harness.publish()
@@ -376,12 +385,14 @@ def _answered_fraction(harness, published) -> float:
 def test_state_watchdog_trips_and_recovers(harness, start):
     ctl = start()
     ctl.wait_commanding()
-    stream = Stream(harness)
+    stream = Stream(harness, alternate=True)
     try:
         stream.resume()
         time.sleep(1.0)
         before = list(stream.published)
         t_last, stamp_last = stream.pause()
+        # The alternating states took the law past its reaching phase before the stop.
+        assert any(s.phase == ControllerStatus.PHASE_HOLDING for _, s in harness.snapshot(harness.statuses))
 
         # The trip answers the last state before the stop, with the safe command.
         def trip():
