@@ -62,12 +62,14 @@ def graph():
     rclpy.try_shutdown()
 
 
-def _start(name: str, *params: str, env=None, tmp_path: Path, node_name: str | None = None
-           ) -> tuple[subprocess.Popen, Path]:
+def _start(name: str, *params: str, env=None, tmp_path: Path, node_name: str | None = None,
+           remaps: tuple[str, ...] = ()) -> tuple[subprocess.Popen, Path]:
     out = tmp_path / f"{name}.out"
     argv = [str(BIN / name), "--ros-args"]
     if node_name:
         argv += ["-r", f"__node:={node_name}"]
+    for r in remaps:
+        argv += ["-r", r]
     for p in params:
         argv += ["-p", p]
     with open(out, "w") as f:
@@ -82,24 +84,24 @@ def _unique(name: str) -> str:
     return f"{name}_t{os.getpid()}_{next(_COUNTER)}"
 
 
-def _endpoints(graph, name: str) -> tuple[set, set]:
+def _endpoints(graph, name: str, namespace: str = "/") -> tuple[set, set]:
     try:
-        pubs = graph.get_publisher_names_and_types_by_node(name, "/")
-        subs = graph.get_subscriber_names_and_types_by_node(name, "/")
+        pubs = graph.get_publisher_names_and_types_by_node(name, namespace)
+        subs = graph.get_subscriber_names_and_types_by_node(name, namespace)
     except Exception:  # not (yet, or no longer) in the graph
         return set(), set()
     return ({(t, ty) for t, types in pubs for ty in types}, {(t, ty) for t, types in subs for ty in types})
 
 
-def _wait_for(graph, name: str, pubs: set, subs: set, proc: subprocess.Popen, out: Path) -> None:
+def _wait_for(graph, name: str, pubs: set, subs: set, proc: subprocess.Popen, out: Path,
+              namespace: str = "/") -> None:
     deadline = time.monotonic() + GRAPH_TIMEOUT
     have = (set(), set())
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             pytest.fail(f"{name} exited with {proc.returncode}:\n{out.read_text()}")
-        names = graph.get_node_names()
-        if name in names:
-            have = _endpoints(graph, name)
+        if (name, namespace) in graph.get_node_names_and_namespaces():
+            have = _endpoints(graph, name, namespace)
             if pubs <= have[0] and subs <= have[1]:
                 return
         time.sleep(0.1)
@@ -141,6 +143,37 @@ def test_node_in_graph_and_clean_exit(case, graph, ros_env, tmp_path):
         rc = _interrupt(proc, out) if proc.poll() is None else proc.returncode
     assert rc == 0, out.read_text()
     assert "Traceback" not in out.read_text()
+
+
+def _in(namespace: str, *endpoints: tuple[str, str]) -> set:
+    """The endpoints with their topics below ``namespace``."""
+    return {(namespace + topic, typ) for topic, typ in endpoints}
+
+
+# Namespaced and remapped: the per-sample topics follow the namespace and the remaps;
+# /clock and /diagnostics stay absolute (time sources and diagnostic aggregators listen
+# there); the controller's command remapped as a bag replay through a new tuning does.
+NAMESPACED = {
+    "plant_simulator": (["timing:=lockstep"], (), _in("/rig1", STATE, TRUTH) | {CLOCK, DIAGNOSTICS},
+                        _in("/rig1", COMMAND)),
+    "controller": (["use_sim_time:=true"], ("actuator/command:=replay/command",),
+                   {("/rig1/replay/command", COMMAND[1])} | _in("/rig1", STATUS) | {DIAGNOSTICS},
+                   _in("/rig1", STATE, REFERENCE) | {CLOCK}),
+    "reference": ([], (), _in("/rig1", REFERENCE) | {DIAGNOSTICS}, _in("/rig1", STATE)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(NAMESPACED))
+def test_node_namespaced_and_remapped(name, graph, ros_env, tmp_path):
+    params, remaps, pubs, subs = NAMESPACED[name]
+    unique = _unique(name)
+    proc, out = _start(name, *params, env=ros_env, tmp_path=tmp_path, node_name=unique,
+                       remaps=("__ns:=/rig1", *remaps))
+    try:
+        _wait_for(graph, unique, pubs, subs, proc, out, namespace="/rig1")
+    finally:
+        rc = _interrupt(proc, out) if proc.poll() is None else proc.returncode
+    assert rc == 0, out.read_text()
 
 
 @pytest.mark.skipif(not HAS_RECORDER, reason="hosm_ros.nodes.bag_recorder not written yet")

@@ -187,7 +187,7 @@ class PlantSimulator(Node):
         # Endpoints last: once they are in the graph, the node is ready.
         self.state_pub = self.create_publisher(ActuatorState, "actuator/state", qos.STATE)
         self.truth_pub = self.create_publisher(PlantTruth, "plant/truth", qos.TRUTH)
-        self.clock_pub = (self.create_publisher(Clock, "clock", qos.CLOCK)
+        self.clock_pub = (self.create_publisher(Clock, "/clock", qos.CLOCK)  # absolute, as time sources listen
                           if self.timing == "lockstep" else None)
         self.command_sub = self.create_subscription(
             ValveCommand, "actuator/command", self._on_command, qos.COMMAND)
