@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import importlib
 import json
 import os
 import re
@@ -57,6 +58,7 @@ from pathlib import Path
 import yaml
 
 from .core.errors import HosmError, ParameterError
+from .core.gains import load_gain_table
 from .core.plant import PlantParams
 from .core.trajectory import Trajectory, TrajectoryParams
 from .paths import config_file
@@ -149,6 +151,31 @@ def _value(v) -> str:
     return repr(v)
 
 
+# The nodes whose parameters a bag records (the recorder's own are about the file).
+RECORDED_PARAMETERS = ("controller", "reference", "plant_simulator")
+
+
+def resolved_parameters(params: dict, overrides: dict[str, dict]) -> dict[str, dict]:
+    """``{node: {name: value}}`` each node of :data:`RECORDED_PARAMETERS` starts with:
+    its declared defaults, the parameter file's section over them, bring-up's
+    overrides over both (as ``--params-file`` then ``-p`` resolve them)."""
+    out = {}
+    for node in RECORDED_PARAMETERS:
+        specs = importlib.import_module(f"hosm_ros.nodes.{node}").SPECS
+        values = {s.name: s.default for s in specs}
+        values.update((k, v) for k, v in _section(params, node).items() if k in values)
+        values.update((k, v) for k, v in overrides.get(node, {}).items() if k in values)
+        out[node] = values
+    return out
+
+
+def gain_table_settings(gains_file: str) -> dict:
+    """What the controller's gain table was computed from (its CSV header, eqs 14-22)."""
+    table = load_gain_table(config_file(gains_file))
+    return {"order": table.order, "t_F_s": table.t_F, "epsilon_s": table.epsilon,
+            "Q": table.Q.tolist(), "P_F": table.P_F.tolist()}
+
+
 def _command(name: str, params_file: Path, overrides: dict) -> list[str]:
     exe = Path(sys.executable).parent / name
     argv = [str(exe)] if exe.is_file() and os.access(exe, os.X_OK) else [sys.executable, "-m", f"hosm_ros.nodes.{name}"]
@@ -232,15 +259,17 @@ class Bringup:
             "plant_simulator": sim,
         }
         if self.bag is not None:
-            plant = _section(params, "plant_simulator")
+            resolved = resolved_parameters(params, overrides)
+            plant, controller = resolved["plant_simulator"], resolved["controller"]
             settings = {
                 "mode": a.mode, "timing": a.timing, "duration_s": self.duration,
-                "seed": a.seed if a.seed is not None else plant.get("seed", 0),
-                "mass_kg": a.mass if a.mass is not None else
-                PlantParams.mass_nominal * float(plant.get("mass_factor", 1.0)),
-                "gains_file": _section(params, "controller").get("gains_file", "gains_default.csv"),
+                "seed": plant["seed"],
+                "mass_kg": a.mass if a.mass is not None else PlantParams.mass_nominal * float(plant["mass_factor"]),
+                "gains_file": controller["gains_file"],
                 "params_file": str(self.params_file), "ros_domain_id": self.env["ROS_DOMAIN_ID"],
                 "started": _dt.datetime.now().isoformat(timespec="seconds"),
+                "gain_table": gain_table_settings(controller["gains_file"]),
+                "parameters": resolved,
             }
             overrides["bag_recorder"].update(path=str(self.bag), settings=json.dumps(settings))
         names = [n for n in NODES if not (n == "bag_recorder" and self.bag is None)]

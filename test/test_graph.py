@@ -5,6 +5,8 @@
   metrics in MIMO only, exactly as :func:`hosm_ros.core.closedloop.simulate` calls
   it) equal those of ``simulate`` with the same seed, and so do the signals, bit
   for bit: the ROS graph runs the very same sequence of floating-point operations.
+  ``hosm-analyze --json`` on the bag prints what ``hosm-sim --json`` prints, and the
+  bag's settings hold every node parameter and the gain table's horizon.
 * Real time, 3 s: it runs, every sample's command is finite and within +-10 V, most
   samples are answered, and, when the machine let most commands arrive within their
   period, it tracks (max error below a loose bound). A machine that cannot hold the
@@ -15,6 +17,7 @@ Each run prints the simulator's summary (speed, command counts, latencies).
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import subprocess
@@ -61,6 +64,13 @@ def _bringup(tmp_path: Path, env: dict, *args: str, timeout: float) -> tuple[Pat
     return bag, text
 
 
+def _run(name: str, *args: str, env: dict) -> str:
+    proc = subprocess.run([str(BIN / name), *args], env=env, stdin=subprocess.DEVNULL, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
 def _bag_metrics(signals: dict, mode: str, params: PlantParams):
     """compute_metrics on the bag's signals, with the arguments closedloop.simulate gives it."""
     s = signals
@@ -102,6 +112,22 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     theirs = result.metrics.to_dict()
     different = {k: (ours[k], theirs[k]) for k in theirs if not _same(ours[k], theirs[k])}
     assert not different, different
+
+    # What a user types: hosm-analyze on the bag prints what hosm-sim printed.
+    analyzed = json.loads(_run("hosm-analyze", "--json", str(bag), env=ros_env))
+    printed = json.loads(_run("hosm-sim", "--mode", mode, "--seed", str(SEED), "--json", env=ros_env))
+    keys = [k for k in printed if k != "settings"]
+    assert len(keys) >= 10, keys
+    different = {k: (analyzed.get(k), printed[k]) for k in keys if not _same(analyzed.get(k), printed[k])}
+    assert not different, different
+    # The run's settings, from the bag's MCAP metadata: every node parameter and the table.
+    settings = analyzed["settings"]
+    assert (settings["mode"], settings["seed"]) == (mode, SEED)
+    assert settings["parameters"]["controller"]["mode"] == mode
+    assert settings["parameters"]["plant_simulator"]["seed"] == SEED
+    assert settings["parameters"]["controller"]["alpha"] == ControllerParams().alpha
+    table = load_gain_table(config_file(settings["gains_file"]))
+    assert (settings["gain_table"]["t_F_s"], settings["gain_table"]["epsilon_s"]) == (table.t_F, table.epsilon)
 
 
 def _cpu_times() -> list[int] | None:

@@ -50,6 +50,7 @@ __all__ = ["ProgressBar", "build_parser", "format_comparison", "format_report", 
 
 PROG = "hosm-analyze"
 LABEL_WIDTH = 26  # the label column of hosm_ros.cli.sim.format_table
+SETTINGS_LABEL_WIDTH = 40  # widest settings label ("plant_simulator.dry_friction_factor")
 SETTINGS_WIDTH = 28  # widest settings column; longer values are cut (full in --json)
 PROGRESS_DELAY = 1.0  # s: a bag read faster than this shows no bar
 PROGRESS_REDRAW = 0.1  # s between two redraws of the bar
@@ -146,6 +147,7 @@ LOOP_ROWS = (
     ("clock", "clock of the stamps", 1.0, ""),
 )
 # Settings shown first, in this order, when a bag has them.
+NODE_PARAMETERS = "parameters."  # settings key of the nodes' parameters (hosm-bringup records them)
 SETTINGS_FIRST = ("mode", "timing", "mass_kg", "mass", "gains", "gains_file", "duration_s", "duration", "seed")
 
 
@@ -167,11 +169,11 @@ def _paper_key(a: BagAnalysis) -> tuple[str, float] | None:
         return None
 
 
-def _row(label: str, cells: list[str], width: int) -> str:
-    if len(label) > LABEL_WIDTH - 1:
-        label = label[:LABEL_WIDTH - 2] + "~"
+def _row(label: str, cells: list[str], width: int, label_width: int = LABEL_WIDTH) -> str:
+    if len(label) > label_width - 1:
+        label = label[:label_width - 2] + "~"
     cells = [c if len(c) < width else c[:width - 2] + "~" for c in cells]
-    return f"{label:<{LABEL_WIDTH}}" + "".join(f"{c:>{width}}" for c in cells)
+    return f"{label:<{label_width}}" + "".join(f"{c:>{width}}" for c in cells)
 
 
 def _setting(value: Any) -> str:
@@ -189,12 +191,21 @@ def _settings_block(analyses: list[tuple[str, BagAnalysis]]) -> list[str]:
     if not keys:
         return [title, "  (none recorded)"]
     cells = {k: [_setting(f.get(k)) for f in flat] for k in keys}
+    # Every node parameter the run started with: only those that differ between the bags.
+    node_params = [k for k in keys if k.startswith(NODE_PARAMETERS)]
+    same = [k for k in node_params if len(set(cells[k])) == 1]
+    keys = [k for k in keys if k not in same]
     longest = max(len(c) for row in cells.values() for c in row)
     width = min(max(14, longest + 2, *(len(name) + 2 for name, _ in analyses)), SETTINGS_WIDTH)
-    lines = [title, f"{'':<{LABEL_WIDTH}}" + "".join(f"{name:>{width}}" for name, _ in analyses)]
+    labels = {k: k.removeprefix(NODE_PARAMETERS) for k in keys}
+    label_width = min(max(LABEL_WIDTH, *(len(v) + 2 for v in labels.values())), SETTINGS_LABEL_WIDTH)
+    lines = [title, f"{'':<{label_width}}" + "".join(f"{name:>{width}}" for name, _ in analyses)]
     for key in keys:
         mark = "*" if len(analyses) > 1 and len(set(cells[key])) > 1 else " "
-        lines.append(_row(f"{mark}{key}", cells[key], width))
+        lines.append(_row(f"{mark}{labels[key]}", cells[key], width, label_width))
+    if same:
+        lines.append(f"  ({len(same)} node parameters{' the same in every bag' if len(analyses) > 1 else ''}: "
+                     "--json lists them)")
     return lines
 
 
