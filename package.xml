@@ -12,6 +12,7 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
@@ -20,6 +21,14 @@
   <exec_depend>python3-yaml</exec_depend>
   <!-- only for the off-line gain generator (hosm-gains); the nodes read its tables -->
   <exec_depend>python3-scipy</exec_depend>
+  <!-- hosm-analyze/hosm-sim plot figures -->
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- launch/hosm.launch.py (hosm-bringup needs neither) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <!-- The MCAP writer and readers (PyPI mcap, mcap-ros2-support) and the tests' second
+       bag reader (PyPI rosbags) have no rosdep keys: `pip install -r requirements.txt`
+       installs them at the pinned versions, as `make venv` does. -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -17,8 +17,13 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 PREFIX = pathlib.Path(sys.prefix)
 PY_VERSION = f'python{sys.version_info.major}.{sys.version_info.minor}'
 
-EXEC_DEPENDS = {'rclpy', 'std_msgs', 'diagnostic_msgs', 'rosgraph_msgs', 'hosm_ros_msgs',
-                'python3-numpy', 'python3-scipy', 'python3-yaml'}
+EXEC_DEPENDS = {'rclpy', 'rcl_interfaces', 'std_msgs', 'diagnostic_msgs', 'rosgraph_msgs', 'hosm_ros_msgs',
+                'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-matplotlib', 'launch', 'launch_ros'}
+# Imported by hosm_ros but without a rosdep key (package.xml says so): pinned in requirements.txt.
+PIP_ONLY = {'mcap': 'mcap', 'mcap_ros2': 'mcap-ros2-support'}
+# rosdep keys of the imported modules that have one.
+ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
+               'matplotlib': 'python3-matplotlib'}
 TEST_DEPENDS = {'python3-pytest'}
 MESSAGES = ('ActuatorState', 'ValveCommand', 'Reference', 'ControllerStatus', 'PlantTruth')
 
@@ -83,6 +88,26 @@ def test_package_xml():
     assert EXEC_DEPENDS <= exec_depends, f'missing exec_depend: {EXEC_DEPENDS - exec_depends}'
     assert TEST_DEPENDS <= test_depends, f'missing test_depend: {TEST_DEPENDS - test_depends}'
     assert package.version == _setup_keyword('version')
+
+
+def test_every_imported_package_is_declared():
+    """Every third-party module hosm_ros imports is an exec_depend of package.xml or, without a
+    rosdep key, pinned in requirements.txt (zstandard and lz4 are left out: hosm-bag recover
+    imports them only for the compressed chunks of bags other recorders wrote)."""
+    imported = set()
+    for path in (REPO / 'hosm_ros').rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                imported.add(node.module.split('.')[0])
+    third_party = imported - set(sys.stdlib_module_names) - {'hosm_ros', 'zstandard', 'lz4'}
+    exec_depends = {d.name for d in _parse_manifest(REPO / 'package.xml').exec_depends}
+    pinned = {line.split('==')[0].split('[')[0].strip().lower()
+              for line in (REPO / 'requirements.txt').read_text().splitlines() if '==' in line}
+    undeclared = {m for m in third_party
+                  if ROSDEP_KEYS.get(m, m) not in exec_depends and PIP_ONLY.get(m) not in pinned}
+    assert not undeclared, f'imported but neither in package.xml nor pinned: {sorted(undeclared)}'
 
 
 def test_msgs_package_xml():
