@@ -137,6 +137,7 @@ class LoopHealth:
     gap_events: int  # jumps of the sample counter
     duplicate_states: int
     commands_missing: int  # state samples without a command
+    commands_late: int | None  # state samples whose command came after period_s (None: no period)
     commands_without_state: int  # commands answering a sample that is not in the bag
     compute_time_p50_s: float | None
     compute_time_p99_s: float | None
@@ -473,9 +474,11 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
         basis = "command sent - state sent (wall clock)"
         sent, received = s_pub[answered], c_pub[idx[answered]] if c_samples.size else c_pub[:0]
     latency = (received - sent) / _NS
-    in_period = None
-    if period_ns is not None and s_samples.size:
-        in_period = float(np.count_nonzero(latency <= period_ns / _NS) / s_samples.size)
+    in_period = late = None
+    if period_ns is not None:
+        late = int(np.count_nonzero(latency > period_ns / _NS))
+        if s_samples.size:
+            in_period = float(np.count_nonzero(latency <= period_ns / _NS) / s_samples.size)
     orphans = int(np.count_nonzero(~np.isin(c_samples, s_samples)))
     compute = np.asarray([float(m.compute_time) for m in statuses], dtype=float)
     compute = compute[np.isfinite(compute)]
@@ -488,7 +491,7 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
         states=int(s_samples.size), commands=int(c_samples.size), answered_in_period=in_period,
         latency_p50_s=p50, latency_p99_s=p99, latency_max_s=pmax,
         sample_gaps=gaps, gap_events=int(np.count_nonzero(steps > 1)), duplicate_states=duplicates,
-        commands_missing=int(s_samples.size - np.count_nonzero(answered)),
+        commands_missing=int(s_samples.size - np.count_nonzero(answered)), commands_late=late,
         commands_without_state=orphans,
         compute_time_p50_s=c50, compute_time_p99_s=c99, compute_time_max_s=cmax,
         recorder_missed=missed, recorder_lost=lost, cpu_percent=_cpu_percent(scan, raw), clock=clock,

@@ -286,6 +286,7 @@ def test_loop_health_counts_gaps_misses_and_latency(tmp_path):
     assert (loop.sample_gaps, loop.gap_events) == (3, 1)
     assert loop.commands_missing == 2 and loop.commands_without_state == 1
     assert loop.answered_in_period == pytest.approx(94 / 97)
+    assert loop.commands_late == 97 - 2 - 94  # the one answered after 1.5 ms
     assert loop.latency_p50_s == pytest.approx(300e-6, abs=1e-9)
     assert loop.latency_max_s == pytest.approx(1.5e-3, abs=1e-9)
     assert loop.compute_time_max_s == pytest.approx(99e-6)

@@ -135,6 +135,7 @@ LOOP_ROWS = (
     ("latency_max_s", "latency max", 1e3, "ms"),
     ("sample_gaps", "samples missing (gaps)", 1.0, ""),
     ("duplicate_states", "states duplicated", 1.0, ""),
+    ("commands_late", "commands late", 1.0, ""),
     ("commands_missing", "commands missing", 1.0, ""),
     ("commands_without_state", "commands without state", 1.0, ""),
     ("compute_time_p99_s", "compute time p99", 1e3, "ms"),
