@@ -349,29 +349,46 @@ KILL_AFTER_S = 1.5
 
 
 @pytest.mark.skipif(not RECORDER.exists(), reason='bag_recorder is not installed')
-def test_sigkill_of_the_recorder_then_recover(node, tmp_path):
+@pytest.mark.parametrize('quiet_s', [0.0, 0.2])
+def test_sigkill_of_the_recorder_then_recover(node, tmp_path, quiet_s):
+    """Killed while the messages flow: at most the last LOSS_ALLOWED_S lost. Killed
+    ``quiet_s`` after the last message: those older than LOSS_ALLOWED_S are all on disk
+    (the open chunk is closed by the recorder's timer, not only by the next message).
+
+    The loss is judged from the first message the recorder wrote on: a participant
+    started after another one was killed may get no data for 1-2 s although it is
+    matched (measured here, shared memory and UDP alike; Fast-DDS issue #5053), and
+    what the middleware did not deliver is not the recorder's loss. The warm-up
+    publishes at the same rate until the file grows."""
     path = tmp_path / 'killed.mcap'
     log_path = tmp_path / 'recorder.log'
+    topic = f'/sigkill_{round(quiet_s * 1e3)}ms/actuator/state'  # this case's alone
     with open(log_path, 'wb') as log:
         proc = subprocess.Popen([str(RECORDER), '--ros-args', '-p', f'path:={path}',
-                                 '-p', 'topics:=[/actuator/state]'],
+                                 '-p', f'topics:=[{topic}]'],
                                 env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
-        pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
+        pub = node.create_publisher(ActuatorState, topic, qos.STATE)
         try:
             deadline = time.monotonic() + MATCH_TIMEOUT
             while pub.get_subscription_count() == 0:
                 assert proc.poll() is None, log_path.read_text()
                 assert time.monotonic() < deadline, log_path.read_text()
                 time.sleep(0.05)
+            empty = path.stat().st_size  # header, schema and channel: no chunk yet
             start = time.perf_counter()
-            published = 0
-            while time.perf_counter() - start < KILL_AFTER_S:
+            published, first = 0, None  # first: the sample published when the file first grew
+            while first is None or time.perf_counter() - timed < KILL_AFTER_S:
                 delay = start + published * 1e-3 - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
                 pub.publish(stamped(ActuatorState, time.time_ns(), sample=published))
                 published += 1
+                if first is None and path.stat().st_size > empty:
+                    first, timed = published, time.perf_counter()
+                assert first is not None or time.perf_counter() - start < MATCH_TIMEOUT, (
+                    f'nothing written after {published} messages\n{log_path.read_text()}')
+            time.sleep(quiet_s)
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=10)
         finally:
@@ -381,15 +398,20 @@ def test_sigkill_of_the_recorder_then_recover(node, tmp_path):
             node.destroy_publisher(pub)
     assert read_summary(path) is None  # killed: no summary
     report = recover(path)
-    summary, counts, _ = read_recovered(report.output)
-    recovered = counts.get('/actuator/state', 0)
-    rate = published / KILL_AFTER_S
-    lost_s = (published - recovered) / rate
-    print(f'SIGKILL after {KILL_AFTER_S} s: published {published}, recovered {recovered} '
-          f'({lost_s * 1e3:.0f} ms lost, {report.messages} messages in the recovered file)')
-    assert recovered >= published - LOSS_ALLOWED_S * rate, (
-        f'published {published}, recovered {recovered}: {lost_s * 1e3:.0f} ms lost '
-        f'(allowed {LOSS_ALLOWED_S * 1e3:.0f} ms)')
+    read_recovered(report.output)  # valid for mcap and rosbags alike
+    with open(report.output, 'rb') as f:
+        samples = [m.sample for _, _, _, m in make_reader(f, decoder_factories=[DecoderFactory()])
+                   .iter_decoded_messages(topics=[topic])]
+    expected = published - first
+    recovered = sum(s >= first for s in samples)
+    rate = 1e3  # messages per second
+    lost_s = (expected - recovered) / rate
+    allowed_s = max(LOSS_ALLOWED_S - quiet_s, 0.0)
+    print(f'SIGKILL {quiet_s * 1e3:.0f} ms after {KILL_AFTER_S} s of messages: {expected} published from the '
+          f'first one written ({first} before), recovered {recovered} ({lost_s * 1e3:.0f} ms lost)')
+    assert recovered >= expected - allowed_s * rate, (
+        f'published {expected}, recovered {recovered}: {lost_s * 1e3:.0f} ms lost '
+        f'(allowed {allowed_s * 1e3:.0f} ms)')
 
 
 def test_the_bag_tools_and_the_analysis_need_no_ros():

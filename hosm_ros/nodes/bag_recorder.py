@@ -335,6 +335,10 @@ class BagRecorder(Node):
         try:
             steady = Clock(clock_type=ClockType.STEADY_TIME)  # not sim time: /clock may pause
             self._graph_timer = self.create_timer(GRAPH_PERIOD, self._on_graph_timer, clock=steady)
+            # A chunk no message closes (the traffic stopped) is closed by this timer: its
+            # messages reach the disk at most 1.5 chunk ages after they arrived.
+            self._flush_timer = self.create_timer(MAX_CHUNK_AGE_S / 2, self._writer.flush_stale,
+                                                  clock=steady)
             self._status_timer = self.create_timer(STATUS_PERIOD, self._on_status_timer,
                                                    clock=steady)
             self._window = Window()
@@ -346,7 +350,6 @@ class BagRecorder(Node):
 
     # -- subscriptions -----------------------------------------------------------------
     def _on_graph_timer(self) -> None:
-        self._writer.flush_stale()
         if not self._waiting:
             return
         types = dict(self.get_topic_names_and_types())
