@@ -88,7 +88,7 @@ demo: venv
 bench: venv
 	$(VENV_PY) -m hosm_ros.bench $(BENCH_ARGS)
 
-# Placeholder arguments until hosm-gains settles its interface.
+# The two tables in config/: the default tuning and the paper's (refused at 1 ms unless forced).
 gains: venv
 	$(VENV)/bin/hosm-gains --preset default --out config/gains_default.csv
 	$(VENV)/bin/hosm-gains --preset paper --force --out config/gains_paper.csv

@@ -124,9 +124,12 @@ def test_json_of_a_bag_equals_the_metrics_of_simulate(runs):
     proc = subprocess.run([sys.executable, '-m', 'hosm_ros.cli.analyze', str(path), '--json'],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    got = json.loads(proc.stdout)
+    got = json.loads(proc.stdout, parse_constant=lambda c: pytest.fail(f'not strict JSON: {c}'))
     expected = result.metrics.to_dict()
-    assert all(same(got[k], v) for k, v in expected.items()), (got, expected)
+    assert math.isnan(expected['pressure_error_max_pa'])  # SISO: a metric that does not apply
+    # Strict JSON: what does not apply (NaN) is null.
+    assert all(got[k] is None if isinstance(v, float) and math.isnan(v) else same(got[k], v)
+               for k, v in expected.items()), (got, expected)
     assert got['settings'] == {'mode': 'siso', 'mass_kg': 32.0, 'gains': 'default', 'timing': 'lockstep'}
 
 

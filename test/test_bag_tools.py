@@ -377,7 +377,7 @@ def test_sigkill_of_the_recorder_then_recover(node, tmp_path, quiet_s):
                 time.sleep(0.05)
             empty = path.stat().st_size  # header, schema and channel: no chunk yet
             start = time.perf_counter()
-            published, first = 0, None  # first: the sample published when the file first grew
+            published, first, timed = 0, None, 0.0  # first: the sample published when the file first grew
             while first is None or time.perf_counter() - timed < KILL_AFTER_S:
                 delay = start + published * 1e-3 - time.perf_counter()
                 if delay > 0:

@@ -169,8 +169,9 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
         pytest.skip("this machine cannot hold 1 kHz now: " + figures)
     assert answered >= REALTIME_ANSWERED, figures + "\n" + text
     if in_period < 100 * REALTIME_IN_PERIOD:
-        # A command later than one period acts a period late, and the sampled HOSM loop
-        # does not survive a 1 ms delay (off-line: 0.6 ms costs nothing, 1 ms diverges):
-        # tracking says nothing about the nodes then.
+        # A command later than one period acts a period late; off-line the loop tolerates
+        # every command one or two periods late (hosm-sim --delay 2: 0.25 mm) and not three,
+        # and the stalls that make commands late here also trip the 5 ms watchdogs (0 V):
+        # tracking then says more about the machine than about the nodes.
         pytest.skip("too few commands in period on this machine to judge tracking: " + figures)
     assert error < REALTIME_MAX_ERROR, figures + "\n" + text

@@ -44,6 +44,7 @@ import numpy as np
 
 from ..analysis import PHASE_NAMES, BagAnalysis, CommandComparison, analyze_bag, compare_bags, export_csv
 from ..core.errors import HosmError
+from . import json_text
 from .sim import PAPER, format_table
 
 __all__ = ["ProgressBar", "build_parser", "format_comparison", "format_report", "main"]
@@ -381,7 +382,7 @@ def _main_compare(args) -> int:
     for warning in comparison.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     if args.json:
-        print(json.dumps(comparison.to_dict(), allow_nan=True))
+        print(json_text(comparison.to_dict()))
     else:
         print(format_comparison(comparison))
     if args.plot:
@@ -440,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     if analysed:
         if args.json:
             for _, a in analysed:
-                print(json.dumps(a.to_dict(), allow_nan=True))
+                print(json_text(a.to_dict()))
         else:
             print(format_report(analysed))
         if args.plot:

@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import sys
 
 from ..bag.recover import BagInfo, default_output, inspect_bag, recover
 from ..core.errors import HosmError
+from . import json_text
 from .analyze import ProgressBar
 
 __all__ = ["build_parser", "format_info", "main"]
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             info = inspect_bag(args.bag, progress=progress)
             bar.close()
             if args.json:
-                print(json.dumps(info.to_dict()))
+                print(json_text(info.to_dict()))
             else:
                 print(format_info(info))
             return 0

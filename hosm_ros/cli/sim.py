@@ -13,7 +13,6 @@ Examples
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from dataclasses import replace
@@ -25,6 +24,7 @@ from ..core.gains import load_gain_table
 from ..core.plant import PlantParams
 from ..core.trajectory import Trajectory, TrajectoryParams
 from ..paths import config_file
+from . import json_text
 from .plant_options import add_plant_arguments, plant_fields
 
 __all__ = ["main", "build_parser", "setup_from_args", "format_table", "PAPER"]
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
         plot_run(result.signals, args.plot, title=f"hosm-sim {args.mode}, {args.mass:g} kg, gains {args.gains}")
     if args.json:
-        print(json.dumps({**metrics, "settings": settings}, allow_nan=True))
+        print(json_text({**metrics, "settings": settings}))
     else:
         print(
             f"hosm-sim: {args.mode.upper()}, {args.mass:g} kg, gains '{args.gains}' "
