@@ -11,6 +11,8 @@
   samples are answered, and, when the machine let most commands arrive within their
   period, it tracks (max error below a loose bound). A machine that cannot hold the
   1 kHz schedule, or deliver most commands in period, skips with its figures.
+* Failure and Ctrl-C: a node stopping on a bad parameter stops the bring-up with its
+  exit status and message; SIGINT mid-run stops every node and leaves a complete bag.
 
 Each run prints the simulator's summary (speed, command counts, latencies).
 """
@@ -20,12 +22,15 @@ from __future__ import annotations
 import json
 import math
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("rclpy")
 bag_reader = pytest.importorskip("hosm_ros.bag.reader")
@@ -175,3 +180,49 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
         # tracking then says more about the machine than about the nodes.
         pytest.skip("too few commands in period on this machine to judge tracking: " + figures)
     assert error < REALTIME_MAX_ERROR, figures + "\n" + text
+
+
+# -- bring-up on failure and on Ctrl-C ----------------------------------------------------
+def test_bringup_exits_with_the_failing_nodes_status(tmp_path, ros_env):
+    """A node that stops at start (a bad parameter) stops the bring-up with its status,
+    its message on stderr, and the others stopped; the bag is still a complete file."""
+    params = yaml.safe_load(config_file("hosm.yaml").read_text())
+    params["controller"]["ros__parameters"]["alpha"] = -1.0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(params))
+    bag = tmp_path / "bad.mcap"
+    proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "lockstep", "--duration", "1", "--params", str(bad),
+                           "--bag", str(bag)], env=ros_env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "controller exited with status 2" in proc.stderr
+    assert "invalid parameter alpha" in proc.stderr
+    info = json.loads(_run("hosm-bag", "info", "--json", str(bag), env=ros_env))
+    assert info["complete"], info["status"]
+
+
+def test_bringup_stops_cleanly_on_ctrl_c(tmp_path, ros_env):
+    """SIGINT (Ctrl-C in the terminal) mid-run: the nodes stop, the bag is complete and
+    says it was interrupted, and the exit status is 130, the shell's for SIGINT."""
+    bag = tmp_path / "interrupted.mcap"
+    proc = subprocess.Popen([str(BIN / "hosm-bringup"), "--timing", "realtime", "--duration", "60",
+                             "--bag", str(bag)], env=ros_env, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (bag.exists() and bag.stat().st_size > 300_000):  # the loop runs: chunks reach the disk
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no data recorded"
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "interrupted; stopping the nodes" in err
+    info = json.loads(_run("hosm-bag", "info", "--json", str(bag), env=ros_env))
+    assert info["complete"], info["status"]
+    assert info["metadata"]["hosm_ros_recording"]["stop"] == "SIGINT"
+    assert info["messages"] > 1000
