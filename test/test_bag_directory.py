@@ -8,8 +8,10 @@ summary, and the ``mcap_ros2`` decoder). A full disk is simulated with
 "File too large", as they would with ENOSPC).
 """
 
+import contextlib
 import errno
 import io
+import json
 import os
 import re
 import signal
@@ -33,6 +35,7 @@ from hosm_ros.bag import BagWriter, QosProfile, read_bag, read_metadata
 from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter, bag_files, read_bag_info, unlisted_files
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.bag.recover import recover
+from hosm_ros.cli import bag as bag_cli
 from recording import RECORDER, STOP_TIMEOUT, Recorder
 
 NS = 1_000_000_000
@@ -235,6 +238,47 @@ def test_write_error_ends_the_writer_and_the_closed_chunks_recover(tmp_path):
     counts, _, _ = check_mcap_file(report.output)
     assert counts == {'/actuator/state': error.messages_on_disk}
     assert check_rosbags(report.output)['/actuator/state'][0] == error.messages_on_disk
+
+
+def test_hosm_bag_recovers_a_crashed_bag_directory(tmp_path):
+    """``hosm-bag info`` of a crashed bag directory names the unnamed file; ``hosm-bag
+    recover`` makes a new bag directory of all the files, whose metadata.yaml rosbags
+    and mcap agree with, holding every message of the closed chunks in order."""
+    path = tmp_path / 'crash'
+    bag = BagDirectoryWriter(path, max_bag_size=MIN_SPLIT_SIZE, settings={'mode': 'siso'})
+    bag.add_topic('/actuator/state', STATE, qos_profiles=[QosProfile(depth=1000)])
+    bag.add_topic('/actuator/command', COMMAND)
+    k = 0
+    while len(bag.files) < 3 or bag.messages_on_disk < bag.message_count - 50:
+        bag.add('/actuator/state', NS + k, serialize_message(ActuatorState(sample=k)))
+        bag.add('/actuator/command', NS + k, serialize_message(ValveCommand(sample=k)))
+        k += 1
+    on_disk = bag.messages_on_disk  # no close(): the third file has no summary
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert bag_cli.main(['info', str(path)]) == 0
+    assert 'crash_2.mcap' in out.getvalue() and 'status:    incomplete' in out.getvalue()
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert bag_cli.main(['recover', str(path)]) == 0
+    fixed = tmp_path / 'crash.recovered'
+    info = read_bag_info(fixed)
+    assert info['relative_file_paths'] == ['crash_0.mcap', 'crash_1.mcap', 'crash_2.mcap']
+    assert info['custom_data'] == {'mode': 'siso'}
+    counts = check_rosbags(fixed)
+    per_topic = {t['topic_metadata']['name']: t['message_count'] for t in info['topics_with_message_count']}
+    assert {t: v[0] for t, v in counts.items()} == per_topic
+    assert info['message_count'] == sum(f['message_count'] for f in info['files']) == sum(per_topic.values())
+    assert info['message_count'] >= on_disk
+    samples = [m.sample for m in read_bag(fixed)['/actuator/state']]
+    assert samples == list(range(len(samples)))  # in order, none missing before the cut
+    offers = info['topics_with_message_count'][0]['topic_metadata']['offered_qos_profiles']
+    assert offers[0]['reliability'] == 'reliable' and offers[0]['depth'] == 1000
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert bag_cli.main(['info', str(fixed), '--json']) == 0
+    assert json.loads(out.getvalue())['complete'] is True
+    assert bag_cli.main(['recover', str(path)]) == 2  # the output exists: refused, named
 
 
 # --- the recorder's files ------------------------------------------------------------------

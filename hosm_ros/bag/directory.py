@@ -34,12 +34,15 @@ This module imports no ROS package.
 from __future__ import annotations
 
 import os
+import shutil
+from dataclasses import dataclass
 from pathlib import Path, PurePath
 from typing import Iterable, Mapping, Sequence
 
 import yaml
+from mcap.reader import make_reader
 
-from .recover import BagFileError
+from .recover import BagFileError, BagInfo, Progress, RecoveryReport, inspect_bag, recover
 from .writer import (
     CHUNK_SIZE,
     MAX_CHUNK_AGE_S,
@@ -58,10 +61,18 @@ __all__ = [
     "METADATA_FILE",
     "MIN_SPLIT_SIZE",
     "BagDirectoryWriter",
+    "DirectoryInfo",
+    "DirectoryRecovery",
     "bag_files",
+    "bag_information",
+    "default_directory_output",
+    "directory_files",
     "file_name",
+    "information_of_files",
+    "inspect_directory",
     "is_bag_directory",
     "read_bag_info",
+    "recover_directory",
     "unlisted_files",
     "write_bag_info",
 ]
@@ -147,6 +158,195 @@ def unlisted_files(path: str | os.PathLike) -> list[Path]:
         return []
     named = {f.name for f in bag_files(p)}
     return sorted(f for f in p.glob("*.mcap") if f.name not in named)
+
+
+def bag_information(files: Sequence[Mapping], topics: Mapping[str, tuple[str, str, str, int]],
+                    custom_data: Mapping[str, str], compression_format: str = "") -> dict:
+    """``rosbag2_bagfile_information`` (v9) of a bag directory.
+
+    Parameters
+    ----------
+    files : sequence of mapping
+        rosbag2 ``files`` entries, in order (``path``, ``starting_time``, ``duration``,
+        ``message_count``).
+    topics : mapping
+        topic -> (type, ``offered_qos_profiles`` text, type hash, message count).
+    custom_data : mapping of str to str
+        The run settings.
+    compression_format : str
+        "" or "zstd".
+    """
+    with_messages = [f for f in files if f["message_count"]]
+    if with_messages:
+        start = min(f["starting_time"]["nanoseconds_since_epoch"] for f in with_messages)
+        end = max(f["starting_time"]["nanoseconds_since_epoch"] + f["duration"]["nanoseconds"]
+                  for f in with_messages)
+    else:
+        start = end = 0
+    return {
+        "version": ROSBAG2_METADATA_VERSION,
+        "storage_identifier": "mcap",
+        "duration": {"nanoseconds": end - start},
+        "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": sum(f["message_count"] for f in files),
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": topic, "type": type_name, "serialization_format": MESSAGE_ENCODING,
+                                "offered_qos_profiles": _qos_sequence(qos), "type_description_hash": type_hash},
+             "message_count": count}
+            for topic, (type_name, qos, type_hash, count) in topics.items()
+        ],
+        "compression_format": compression_format,
+        "compression_mode": "",
+        "relative_file_paths": [f["path"] for f in files],
+        "files": list(files),
+        "custom_data": {str(k): str(v) for k, v in custom_data.items()},
+        "ros_distro": ROS_DISTRO,
+    }
+
+
+def _file_index(path: Path) -> tuple[int, str]:
+    """Sort key of rosbag2's ``<name>_<index>.mcap``: by index (``_10`` after ``_9``)."""
+    stem, _, index = path.stem.rpartition("_")
+    return (int(index), path.name) if stem and index.isdigit() else (-1, path.name)
+
+
+def directory_files(directory: str | os.PathLike) -> tuple[list[Path], list[Path]]:
+    """The bag directory's files ``metadata.yaml`` names, and those it does not (the one a
+    killed recorder was writing), by index."""
+    return bag_files(directory), sorted(unlisted_files(directory), key=_file_index)
+
+
+def information_of_files(paths: Sequence[Path], custom_data: Mapping[str, str],
+                         compression_format: str = "") -> dict:
+    """``rosbag2_bagfile_information`` of complete MCAP files, from their summaries."""
+    files, topics = [], {}
+    for path in paths:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is None or summary.statistics is None:
+            raise BagFileError(f"{path}: has no summary; recover it first")
+        stats = summary.statistics
+        start, end = (stats.message_start_time, stats.message_end_time) if stats.message_count else (0, 0)
+        files.append({"path": path.name, "starting_time": {"nanoseconds_since_epoch": start},
+                      "duration": {"nanoseconds": end - start}, "message_count": stats.message_count})
+        for channel_id, channel in sorted(summary.channels.items()):
+            schema = summary.schemas.get(channel.schema_id)
+            type_name, qos, type_hash, count = topics.get(channel.topic, (
+                schema.name if schema is not None else "", channel.metadata.get("offered_qos_profiles", ""),
+                channel.metadata.get("topic_type_hash", ""), 0))
+            topics[channel.topic] = (type_name, qos, type_hash,
+                                     count + stats.channel_message_counts.get(channel_id, 0))
+    return bag_information(files, topics, custom_data, compression_format)
+
+
+@dataclass
+class DirectoryRecovery:
+    """What :func:`recover_directory` wrote: one report per file, in order."""
+
+    source: str
+    output: str
+    files: list[RecoveryReport]
+    unlisted: list[str]  # source files metadata.yaml did not name
+
+    @property
+    def messages(self) -> int:
+        return sum(r.messages for r in self.files)
+
+    def to_dict(self) -> dict:
+        return {"source": self.source, "output": self.output, "messages": self.messages,
+                "unlisted": self.unlisted, "files": [r.to_dict() for r in self.files]}
+
+
+def default_directory_output(directory: str | os.PathLike) -> Path:
+    """``bags/run`` -> ``bags/run.recovered`` (beside it)."""
+    p = Path(directory)
+    return p.with_name(p.name + ".recovered")
+
+
+def recover_directory(source: str | os.PathLike, output: str | os.PathLike | None = None, *,
+                      salvage: bool = True, overwrite: bool = False,
+                      progress: Progress | None = None) -> DirectoryRecovery:
+    """A new bag directory holding every message of ``source`` that reached the disk.
+
+    Every file of ``source`` (those ``metadata.yaml`` names and those it does not, such
+    as the one a killed recorder was writing) goes through
+    :func:`~hosm_ros.bag.recover.recover` into ``output`` under its own name, and
+    ``output/metadata.yaml`` is made from the files written. The directory is built as
+    ``output + '.partial'`` and renamed when complete.
+
+    Raises
+    ------
+    BagFileError
+        ``source`` is not a bag directory, or ``output`` exists (without ``overwrite``)
+        or is ``source``.
+    """
+    src = Path(source)
+    if not is_bag_directory(src):
+        raise BagFileError(f"{src}: not a bag directory (no {METADATA_FILE})")
+    out = Path(output) if output is not None else default_directory_output(src)
+    if out.exists() and out.resolve() == src.resolve():
+        raise BagFileError(f"{out}: is the bag being recovered; choose another output (-o)")
+    if out.exists() and not overwrite:
+        raise BagFileError(f"{out}: exists; choose another output (-o) or pass --force")
+    listed, unlisted = directory_files(src)
+    try:
+        info = read_bag_info(src)
+    except BagFileError:
+        info = {}
+    partial = out.with_name(out.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir()
+    try:
+        reports = [recover(f, partial / f.name, salvage=salvage, progress=progress) for f in listed + unlisted]
+        written = [partial / f.name for f in listed + unlisted]
+        write_bag_info(partial, information_of_files(written, info.get("custom_data") or {},
+                                                     info.get("compression_format") or ""))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(partial, out)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    for r in reports:
+        r.output = str(out / Path(r.output).name)
+    return DirectoryRecovery(source=str(src), output=str(out), files=reports,
+                             unlisted=[str(f) for f in unlisted])
+
+
+@dataclass
+class DirectoryInfo:
+    """What ``hosm-bag info`` prints for a bag directory: each file's :class:`BagInfo`."""
+
+    path: str
+    files: list[BagInfo]  # the files metadata.yaml names, then the others
+    unlisted: list[str]  # files metadata.yaml does not name
+
+    @property
+    def complete(self) -> bool:
+        return not self.unlisted and all(f.complete for f in self.files)
+
+    @property
+    def messages(self) -> int:
+        return sum(f.messages for f in self.files)
+
+    def topics(self) -> dict[str, tuple[str, int]]:
+        """topic -> (type, messages over every file)."""
+        out: dict[str, tuple[str, int]] = {}
+        for f in self.files:
+            for t in f.topics:
+                out[t.topic] = (t.type, out.get(t.topic, (t.type, 0))[1] + t.messages)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"path": self.path, "complete": self.complete, "messages": self.messages,
+                "unlisted": self.unlisted, "files": [f.to_dict() for f in self.files]}
+
+
+def inspect_directory(directory: str | os.PathLike, progress: Progress | None = None) -> DirectoryInfo:
+    """:func:`~hosm_ros.bag.recover.inspect_bag` of every file of the bag directory."""
+    listed, unlisted = directory_files(directory)
+    return DirectoryInfo(path=str(directory), files=[inspect_bag(f, progress) for f in listed + unlisted],
+                         unlisted=[str(f) for f in unlisted])
 
 
 class BagDirectoryWriter:
@@ -401,35 +601,10 @@ class BagDirectoryWriter:
             files.append(self._writer.file_information())
             for topic, n in self._writer.message_counts.items():
                 counts[topic] = counts.get(topic, 0) + n
-        with_messages = [f for f in files if f["message_count"]]
-        if with_messages:
-            start = min(f["starting_time"]["nanoseconds_since_epoch"] for f in with_messages)
-            end = max(f["starting_time"]["nanoseconds_since_epoch"] + f["duration"]["nanoseconds"]
-                      for f in with_messages)
-        else:
-            start = end = 0
-        topics = [
-            {"topic_metadata": {"name": topic, "type": record["type"],
-                                "serialization_format": MESSAGE_ENCODING,
-                                "offered_qos_profiles": _qos_sequence(record["qos"]),
-                                "type_description_hash": record["type_hash"]},
-             "message_count": counts.get(topic, 0)}
-            for topic, record in self._topics.items()
-        ]
-        return {
-            "version": ROSBAG2_METADATA_VERSION,
-            "storage_identifier": "mcap",
-            "duration": {"nanoseconds": end - start},
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": sum(f["message_count"] for f in files),
-            "topics_with_message_count": topics,
-            "compression_format": "zstd" if self._options["compression"] is CompressionType.ZSTD else "",
-            "compression_mode": "",
-            "relative_file_paths": [f["path"] for f in files],
-            "files": files,
-            "custom_data": dict(self._settings),
-            "ros_distro": ROS_DISTRO,
-        }
+        topics = {topic: (record["type"], record["qos"], record["type_hash"], counts.get(topic, 0))
+                  for topic, record in self._topics.items()}
+        compression = "zstd" if self._options["compression"] is CompressionType.ZSTD else ""
+        return bag_information(files, topics, self._settings, compression)
 
     def _check_open(self) -> None:
         if self._closed:

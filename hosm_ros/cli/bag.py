@@ -8,6 +8,8 @@ Examples
     hosm-bag info bags/run.mcap --json
     hosm-bag recover bags/run.mcap               # -> bags/run.recovered.mcap
     hosm-bag recover bags/run.mcap -o fixed.mcap
+    hosm-bag info bags/run                       # a bag directory: each file, the topics
+    hosm-bag recover bags/run                    # -> bags/run.recovered/, with metadata.yaml
 
 ``info`` works on a file whose recorder was killed: it then streams the file and says
 how many messages its closed chunks hold. ``recover`` writes every message that
@@ -27,7 +29,10 @@ from __future__ import annotations
 import argparse
 import datetime
 import sys
+from pathlib import Path
 
+from ..bag.directory import (METADATA_FILE, DirectoryInfo, inspect_directory, is_bag_directory,
+                             recover_directory)
 from ..bag.recover import BagInfo, default_output, inspect_bag, recover
 from ..core.errors import HosmError
 from . import json_text
@@ -92,17 +97,41 @@ def format_info(info: BagInfo) -> str:
     return "\n".join(lines)
 
 
+def format_directory_info(info: DirectoryInfo) -> str:
+    """The text ``hosm-bag info`` prints for a bag directory: one line per file, the topics
+    over all files."""
+    named = len(info.files) - len(info.unlisted)
+    lines = [f"bag directory: {info.path} ({METADATA_FILE} names {named} file(s))"]
+    if info.unlisted:
+        lines.append(f"           {len(info.unlisted)} file(s) it does not name (being written when the "
+                     f"recording stopped): {', '.join(Path(u).name for u in info.unlisted)}")
+    lines.append("status:    " + ("complete" if info.complete else "incomplete: `hosm-bag recover` makes a "
+                                  "complete copy"))
+    width = max(len(Path(f.path).name) for f in info.files) if info.files else 4
+    for f in info.files:
+        lines.append(f"  {Path(f.path).name:<{width}}  {f.messages:>9} msgs  {f.duration_s:9.3f} s  {f.status}")
+    topics = info.topics()
+    lines.append(f"messages:  {info.messages}")
+    lines.append(f"topics:    {len(topics)}")
+    width_topic = max([len(t) for t in topics] + [5])
+    for topic, (type_name, n) in topics.items():
+        lines.append(f"  {topic:<{width_topic}}  {type_name}  {n:>9} msgs")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0].split(": ", 1)[1],
                                  epilog="Exit status: 0 done, 1 recover found no message, 2 bad input.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     info = sub.add_parser("info", help="topics, types, counts, duration, and whether the file is complete")
-    info.add_argument("bag", metavar="BAG", help="an MCAP file (.mcap)")
+    info.add_argument("bag", metavar="BAG", help="an MCAP file (.mcap) or a rosbag2 bag directory")
     info.add_argument("--json", action="store_true", help="print one JSON object (times in ns)")
     rec = sub.add_parser("recover", help="write what reached the disk into a new, complete file")
-    rec.add_argument("bag", metavar="BAG", help="an MCAP file (.mcap), e.g. one whose recorder was killed")
+    rec.add_argument("bag", metavar="BAG", help="an MCAP file (.mcap), e.g. one whose recorder was killed, "
+                     "or a bag directory (every file, and metadata.yaml, into BAG.recovered/)")
     rec.add_argument("-o", "--output", metavar="OUT",
-                     help="output file (default: BAG's stem + .recovered.mcap, beside it)")
+                     help="output file (default: BAG's stem + .recovered.mcap, beside it; for a directory, "
+                          "BAG.recovered)")
     rec.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     rec.add_argument("--no-salvage", action="store_true",
                      help="keep only the closed chunks (not the complete messages of a chunk cut "
@@ -123,14 +152,24 @@ def main(argv: list[str] | None = None) -> int:
         bar(done / max(size, 1), "reading")
 
     try:
+        directory = is_bag_directory(args.bag)
         if args.command == "info":
-            info = inspect_bag(args.bag, progress=progress)
+            info = (inspect_directory if directory else inspect_bag)(args.bag, progress=progress)
             bar.close()
             if args.json:
                 print(json_text(info.to_dict()))
             else:
-                print(format_info(info))
+                print((format_directory_info if directory else format_info)(info))
             return 0
+        if directory:
+            done = recover_directory(args.bag, args.output, salvage=not args.no_salvage, overwrite=args.force,
+                                     progress=progress)
+            bar.close()
+            print(f"wrote {done.output}: {done.messages} messages in {len(done.files)} file(s), {METADATA_FILE}")
+            for r in done.files:
+                state = "complete, copied" if r.source_complete else f"incomplete ({r.stop})"
+                print(f"  {Path(r.output).name}: {r.messages} messages, from {Path(r.source).name}: {state}")
+            return 0 if done.messages else 1
         out = args.output or str(default_output(args.bag))
         report = recover(args.bag, out, salvage=not args.no_salvage, overwrite=args.force,
                          progress=progress)
