@@ -21,7 +21,8 @@ was recovered.
 
 Exit status: 0 done (``info`` of an incomplete file included), 1 ``recover`` found no
 message (it still writes the header and metadata it could read), 2 bad input (missing
-file, directory, not MCAP, not even a header readable, output exists).
+file, a directory without metadata.yaml, not MCAP, not even a header readable, output
+exists).
 """
 
 from __future__ import annotations
