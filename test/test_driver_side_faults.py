@@ -169,7 +169,9 @@ def _simulator(tmp, env, *params, name='plant_simulator'):
 KILL_AFTER = r'progress sample=([3-9]\d{3}|\d{5,})\b'  # 3 s: in the middle rest at +125 mm
 AFTER_RESUME = 4.0  # s of run after the restarted controller's first command
 # The restarted controller answers with the safe command (FAULT_NO_REFERENCE) until its
-# /reference subscription has matched: measured up to 1.6 s after its first answer here.
+# references arrive: measured up to 1.6 s after its first answer here. A participant
+# started after a kill -9 is matched at once but gets no data for 1-2 s (Fast DDS 2.14,
+# eProsima/Fast-DDS#5053; measured in test_bag_tools' kill test).
 MIN_TAIL = 0.5  # s of law output after RECOVERY for the tracking to be judged
 
 
