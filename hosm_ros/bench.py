@@ -1,5 +1,13 @@
-"""``make bench``: the stack's floor and the real-time graph, measured in one run.
+"""``make bench``: the control law, the off-line loop, the stack's floor and the real-time graph.
 
+0. **Core** (no ROS): the cost of one control step
+   (:meth:`~hosm_ros.core.control.SlidingModeController.update` over the
+   inputs of a recorded Figure 2 cycle, SISO and MIMO) against the 1 ms
+   sampling period; one off-line run (:func:`~hosm_ros.core.closedloop.simulate`)
+   as a multiple of real time; and the batch loop
+   (:func:`~hosm_ros.core.batch.simulate_batch`) for a ladder of Table 1 draws,
+   in seconds of plant simulated per second of wall time on one core, next to
+   the scalar loop's.
 1. **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
    message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
@@ -14,7 +22,7 @@
 Figures are printed, never asserted: these machines are shared and noisy, so
 compare the graph with the floor measured in the same run.
 
-Usage: ``python -m hosm_ros.bench [--duration S] [--skip-graph]``.
+Usage: ``python -m hosm_ros.bench [--duration S] [--skip-graph | --core-only]``.
 """
 
 from __future__ import annotations
@@ -25,13 +33,85 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "ping_pong"]
+__all__ = ["main", "ping_pong", "control_step_costs", "core"]
 
 PERIOD = 1e-3  # s, the loop's sampling period
+BATCH_SIZES = (1, 32, 256, 1024)  # runs per batch of the core section's ladder
+BATCH_DURATION = 2.0  # s of plant per run of the ladder: the initial rest and the first move
+
+
+def control_step_costs(signals: dict, params, model, table, trajectory) -> np.ndarray:
+    """s, the wall time of each :meth:`SlidingModeController.update` call, replaying a run.
+
+    ``signals`` are a :class:`~hosm_ros.core.closedloop.ClosedLoopResult`'s: a
+    fresh controller gets the same measurements and references at the same
+    instants, so it takes the same branches as in the run.
+    """
+    from .core.control import SlidingModeController
+    from .core.plant import Measurement
+
+    recorded = zip(*(signals[name].tolist() for name in ("t", "position", "velocity", "pressure_p", "pressure_n")))
+    inputs = [
+        (t, Measurement(t, k, y, v, pp, pn), trajectory.sample(t)) for k, (t, y, v, pp, pn) in enumerate(recorded)
+    ]
+    ctrl = SlidingModeController(params, model, table)
+    update, clock = ctrl.update, time.perf_counter
+    costs = np.empty(len(inputs))
+    for k, (t, meas, ref) in enumerate(inputs):
+        start = clock()
+        update(t, meas, ref)
+        costs[k] = clock() - start
+    return costs
+
+
+def core() -> None:
+    """Print the core section: control step cost, one off-line run, the batch ladder (about 30 s)."""
+    from .cli.sim import gains_path
+    from .cli.sweep import table1_draws
+    from .core.batch import simulate_batch
+    from .core.closedloop import simulate
+    from .core.control import ControllerParams
+    from .core.gains import load_gain_table
+    from .core.nominal import fit_nominal_model
+    from .core.plant import PlantParams
+    from .core.trajectory import Trajectory
+
+    table = load_gain_table(gains_path("default"))
+    model = fit_nominal_model()
+    trajectory = Trajectory()
+    recorded = {}  # mode: (controller params, the scalar loop's run)
+    for mode in ("siso", "mimo"):
+        params = ControllerParams(mode=mode)
+        started = time.perf_counter()
+        recorded[mode] = (params, simulate(PlantParams(), params, table, trajectory, model=model))
+        wall = time.perf_counter() - started
+        if mode == "siso":
+            scalar_rate = trajectory.duration / wall  # s of plant per s of wall time
+    print(f"core: control law, SlidingModeController.update over the inputs of one Figure 2 cycle "
+          f"({recorded['siso'][1].metrics.samples} samples, 32 kg, noise on)")
+    for mode, (params, result) in recorded.items():
+        us = control_step_costs(result.signals, params, model, table, trajectory) * 1e6
+        budget = PERIOD * 1e6 / 100.0  # us per % of the period
+        p50, p99, mean = np.percentile(us, 50), np.percentile(us, 99), np.mean(us)
+        print(f"  {mode}: p50 {p50:.1f} us ({p50 / budget:.2f} % of 1 ms), p99 {p99:.1f} us "
+              f"({p99 / budget:.2f} %), mean {mean:.1f} us ({mean / budget:.2f} %)")
+    print(f"core: off-line loop, closedloop.simulate, one Figure 2 cycle, SISO: "
+          f"{trajectory.duration / scalar_rate:.2f} s for {trajectory.duration:.2f} s, {scalar_rate:.2f} x real time")
+    print(f"core: batch loop, simulate_batch, Table 1 draws, {BATCH_DURATION:g} s each, SISO, one process")
+    print(f"  {'runs':>6}{'wall (s)':>10}{'plant-s / wall-s':>18}{'x scalar loop':>15}")
+    params = ControllerParams()
+    for n in BATCH_SIZES:
+        plants = [replace(PlantParams(seed=i), **f) for i, f in enumerate(table1_draws(n, seed=1))]
+        started = time.perf_counter()
+        simulate_batch(plants, params, table, trajectory, duration=BATCH_DURATION, model=model)
+        wall = time.perf_counter() - started
+        rate = n * BATCH_DURATION / wall
+        print(f"  {n:>6}{wall:>10.2f}{rate:>18.1f}{rate / scalar_rate:>15.2f}")
 
 
 def _pong(tuned: bool) -> int:
@@ -181,12 +261,16 @@ def _graph(timing: str, duration: float | None, bag: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
-    ap.add_argument("--skip-graph", action="store_true", help="only the ping-pong floor")
+    ap.add_argument("--skip-graph", action="store_true", help="the core section and the ping-pong floor only")
+    ap.add_argument("--core-only", action="store_true", help="the core section only (no ROS)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tuned", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.pong:
         return _pong(args.tuned)
+    core()
+    if args.core_only:
+        return 0
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never off this machine
     for tuned, name in ((False, "bare rclpy (timer, rclpy.spin)"), (True, "tuned as the loop's nodes")):
         floor = ping_pong(args.duration, tuned)

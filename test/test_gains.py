@@ -606,3 +606,17 @@ def test_cli_bad_q_exit_status_2():
     assert res.returncode == 2
     assert "Q" in res.stderr and "expected (3, 3) but found (2, 2)" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_at_many_equals_at_row_by_row():
+    """The vectorized lookup the batch loop uses: each row is at(tau) bit for bit, including
+    the clamps (tau <= 0, tau >= t_F - epsilon), the grid points and a NaN."""
+    table = compute_gain_table(3, np.diag([1.0, 1.0, 7e-3]), 0.1, 0.03)
+    rng = np.random.default_rng(5)
+    taus = np.concatenate([[-1.0, 0.0, table.tau_end, 1.0, np.nan], table.tau[::37],
+                           rng.uniform(0.0, table.tau_end, 500), np.nextafter(table.tau_end, 0.0) * np.ones(1)])
+    many = table.at_many(taus)
+    assert many.shape == (taus.size, 2)
+    for tau, row in zip(taus, many):
+        expected = table.at(tau)
+        assert np.array_equal(row, expected, equal_nan=True), (tau, row, expected)

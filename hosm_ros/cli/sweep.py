@@ -3,7 +3,9 @@
 Every run is the Figure 2 task with sensor noise on, the controller tuned for
 the nominal plant, and the true plant's Table 1 multipliers (mass, viscous and
 dry friction, phi, psi) at the corners of their ranges or drawn uniformly
-inside them. Runs are spread over the machine's cores.
+inside them. The runs of each mode are simulated together
+(:func:`hosm_ros.core.batch.simulate_batch`), in as many batches as there are
+worker processes.
 
 Example::
 
@@ -15,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import random
 import sys
@@ -24,12 +25,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..core.closedloop import simulate
+from ..core.batch import simulate_batch
 from ..core.control import ControllerParams
 from ..core.errors import HosmError
 from ..core.gains import load_gain_table
 from ..core.plant import TABLE1, PlantParams
 from ..core.trajectory import Trajectory, TrajectoryParams
+from . import json_text
 from .sim import gains_path
 
 __all__ = ["main", "table1_corners", "table1_draws", "run_sweep", "SweepSummary"]
@@ -51,13 +53,14 @@ def table1_draws(n: int, seed: int) -> list[dict[str, float]]:
     return [{k: rng.uniform(1.0 - TABLE1[k], 1.0 + TABLE1[k]) for k in names} for _ in range(n)]
 
 
-def _run_one(job: tuple) -> dict:
-    mode, factors, seed, gains, duration = job
-    plant = replace(PlantParams(seed=seed), **factors)
-    result = simulate(
-        plant, ControllerParams(mode=mode), load_gain_table(gains), Trajectory(TrajectoryParams()), duration=duration
+def _run_batch(job: tuple) -> list[dict]:
+    """One batch of runs of one mode: a row (mode, seed, factors, metrics) per run."""
+    mode, runs, gains, duration = job
+    plants = [replace(PlantParams(seed=seed), **factors) for factors, seed in runs]
+    result = simulate_batch(
+        plants, ControllerParams(mode=mode), load_gain_table(gains), Trajectory(TrajectoryParams()), duration=duration
     )
-    return {"mode": mode, "seed": seed, **factors, **result.metrics.to_dict()}
+    return [{"mode": mode, "seed": seed, **factors, **m.to_dict()} for (factors, seed), m in zip(runs, result.metrics)]
 
 
 @dataclass(frozen=True)
@@ -107,18 +110,23 @@ def run_sweep(
         sets.append(("corners", table1_corners()))
     if draws:
         sets.append(("monte carlo", table1_draws(draws, seed)))
-    jobs_list, index = [], []
+    workers = jobs or os.cpu_count() or 1
+    # Every mode's runs in batches of equal size, at least one batch per worker.
+    per_mode = max(1, -(-workers // len(modes)))
+    batches, index = [], []
     for mode in modes:
+        runs = []
         for kind, factor_sets in sets:
             for i, factors in enumerate(factor_sets):
-                jobs_list.append((mode, factors, seed * 100003 + i, path, duration))
+                runs.append((factors, seed * 100003 + i))
                 index.append((mode, kind))
-    workers = jobs or os.cpu_count() or 1
-    if workers > 1:
+        size = max(1, -(-len(runs) // per_mode))
+        batches += [(mode, runs[i:i + size], path, duration) for i in range(0, len(runs), size)]
+    if workers > 1 and len(batches) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            rows = list(pool.map(_run_one, jobs_list, chunksize=4))
+            rows = [row for batch in pool.map(_run_batch, batches) for row in batch]
     else:
-        rows = [_run_one(j) for j in jobs_list]
+        rows = [row for batch in map(_run_batch, batches) for row in batch]
     summaries = []
     for mode in modes:
         for kind, _ in sets:
@@ -149,7 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="seed of the draws and of the sensor noise")
     ap.add_argument("--gains", default="default", help="gain table: preset name or CSV path")
     ap.add_argument("--duration", type=float, default=None, help="s, default one Figure 2 cycle")
-    ap.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    ap.add_argument(
+        "--jobs", type=int, default=None, help="worker processes, one batch of runs each (default: all cores)"
+    )
     ap.add_argument("--json", action="store_true", help="print summaries and every run as JSON")
     args = ap.parse_args(argv)
     if args.draws < 0:
@@ -164,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hosm-sweep: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({"summary": [s.__dict__ for s in summaries], "runs": rows}))
+        print(json_text({"summary": [s.__dict__ for s in summaries], "runs": rows}))
     else:
         print(format_summary(summaries))
     return 1 if any(s.diverged for s in summaries) else 0

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 from .errors import ParameterError, check_positive
 from .gains import GainTable, check_sampling
@@ -52,6 +53,7 @@ from .nominal import NominalModel
 __all__ = [
     "ControllerParams",
     "ControlOutput",
+    "position_gain",
     "SlidingModeController",
     "ACCELERATION_SOURCES",
     "SWITCHING_GAINS",
@@ -103,9 +105,12 @@ class ControllerParams:
             check_positive(name, getattr(self, name))
 
 
-@dataclass(frozen=True)
-class ControlOutput:
-    """One control decision and what led to it (the ControllerStatus fields)."""
+class ControlOutput(NamedTuple):
+    """One control decision and what led to it (the ControllerStatus fields).
+
+    A named tuple: immutable like a frozen dataclass, built in half the time, which
+    counts at 1 kHz.
+    """
 
     u_p: float  # V, saturated
     u_n: float  # V, saturated
@@ -123,7 +128,7 @@ class ControlOutput:
     sigma_2: float  # Pa
 
 
-def _position_gain(params: ControllerParams) -> float:
+def position_gain(params: ControllerParams) -> float:
     """m/s^3, the gain of the position relay: alpha (SISO, eq 32) or alpha_1 (MIMO, eq 41)."""
     return params.alpha if params.mode == "siso" else params.alpha_1
 
@@ -159,10 +164,14 @@ class SlidingModeController:
         self.params = params
         self.model = model
         self.table = table
-        self._alpha = _position_gain(params)
+        self._alpha = position_gain(params)
         dt = params.sampling_period
         wc = 2.0 * math.pi * params.acceleration_cutoff
-        self._filter_gain = wc * dt / (1.0 + wc * dt)  # backward-Euler first-order low-pass
+        # Backward-Euler first-order low-pass of the "filtered" acceleration source.
+        self.filter_gain = wc * dt / (1.0 + wc * dt)
+        # Steps (i) and (iii) of the algorithm use fixed rows: as floats, once.
+        self._lambda_0 = tuple(float(g) for g in table.lambda_0)
+        self._lambda_end = tuple(float(g) for g in table.lambda_F_eps)
         self.reset()
 
     def set_switching_gains(self, **gains: float) -> None:
@@ -184,7 +193,7 @@ class SlidingModeController:
         if unknown:
             raise TypeError(f"not switching gains: {', '.join(unknown)}")
         self.params = p = replace(self.params, **gains)  # ControllerParams checks them
-        self._alpha = _position_gain(p)
+        self._alpha = position_gain(p)
 
     def reset(self) -> None:
         """Back to step (i) of the algorithm, forgetting the acceleration estimate.
@@ -219,29 +228,28 @@ class SlidingModeController:
         if src == "derivative":
             self._accel = raw
         else:
-            self._accel += self._filter_gain * (raw - self._accel)
+            self._accel += self.filter_gain * (raw - self._accel)
         return self._accel
 
     def _gains(self, t: float, sigma: float, sigma_dot: float, sigma_ddot: float) -> tuple[float, float, float]:
         """The algorithm of section 3: returns (tau, lambda_1, lambda_2)."""
-        table = self.table
         if self.phase == PHASE_REACHING:
-            l1, l2 = table.lambda_0
+            l1, l2 = self._lambda_0
             s0 = sigma_ddot + l1 * sigma + l2 * sigma_dot  # S0 = Z2 + lambda_0 Z1
             if self._last_s0 is not None and (s0 == 0.0 or (s0 > 0.0) != (self._last_s0 > 0.0)):
                 self.phase = PHASE_CONVERGING  # S0 reached: t = t0, step (ii)
                 self.t0 = t
             else:
                 self._last_s0 = s0
-                return 0.0, float(l1), float(l2)
+                return 0.0, l1, l2
         if self.phase == PHASE_CONVERGING:
             tau = t - self.t0
-            if tau < table.tau_end:
-                l1, l2 = table.at(tau)
-                return tau, float(l1), float(l2)
+            if tau < self.table.tau_end:
+                l1, l2 = self.table.at(tau).tolist()
+                return tau, l1, l2
             self.phase = PHASE_HOLDING  # step (iii)
-        l1, l2 = table.lambda_F_eps
-        return t - self.t0, float(l1), float(l2)
+        l1, l2 = self._lambda_end
+        return t - self.t0, l1, l2
 
     def update(self, t: float, measurement, reference) -> ControlOutput:
         """Compute the two valve voltages for one state sample.

@@ -367,6 +367,25 @@ class GainTable:
             return self._lam[0].copy()
         return np.full(self.order - 1, np.nan)
 
+    def at_many(self, tau) -> np.ndarray:
+        """:meth:`at` for each of ``tau`` (s, shape (m,)); shape (m, r-1).
+
+        The same arithmetic row by row, so each row equals ``at(tau[j])`` bit for bit
+        (the batch loop's controllers, :mod:`hosm_ros.core.batch`, need that).
+        """
+        tau = np.asarray(tau, dtype=float)
+        out = np.full((tau.size, self.order - 1), np.nan)
+        x = tau * self._inv_dt
+        inside = (tau > 0.0) & (tau < self.tau_end)
+        i = np.zeros(tau.size, dtype=int)
+        i[inside] = x[inside].astype(int)
+        inside &= i < self._n_int  # rounding at the very end gives the last row, as at()
+        j = i[inside]
+        out[inside] = self._lam[j] + (x[inside] - j)[:, None] * self._dlam[j]
+        out[(tau > 0.0) & ~inside] = self._lam[-1]
+        out[tau <= 0.0] = self._lam[0]
+        return out
+
     def __repr__(self) -> str:
         return (
             f"GainTable(order={self.order}, t_F={self.t_F!r}, epsilon={self.epsilon!r}, n={self.tau.size}, "
