@@ -1,6 +1,6 @@
-"""``make bench``: the control law, the off-line loop, the stack's floor and the real-time graph.
+"""``make bench``: the control law, the off-line loop, the recorder, the stack's floor and the graph.
 
-0. **Core** (no ROS): the cost of one control step
+1. **Core** (no ROS): the cost of one control step
    (:meth:`~hosm_ros.core.control.SlidingModeController.update` over the
    inputs of a recorded Figure 2 cycle, SISO and MIMO) against the 1 ms
    sampling period; one off-line run (:func:`~hosm_ros.core.closedloop.simulate`)
@@ -8,14 +8,16 @@
    (:func:`~hosm_ros.core.batch.simulate_batch`) for a ladder of Table 1 draws,
    in seconds of plant simulated per second of wall time on one core, next to
    the scalar loop's.
-1. **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
+2. **Storage**: the recorder's writer at the graph's traffic, CPU per message and the
+   data a ``kill -9`` can lose, with its chunking and with rosbag2's default chunk.
+3. **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
    message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
    ``rclpy.spin``, what rclpy does out of the box) and tuned the way the loop's
    nodes run (absolute deadlines, :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
    frozen GC, ``SCHED_FIFO``). No control law and no plant run: this is what
    rclpy on this machine can do.
-2. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
+4. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
    the bag's loop health and tracking next to a lock-step run of the same
    settings (the deterministic reference).
 
@@ -38,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "ping_pong", "control_step_costs", "core"]
+__all__ = ["main", "ping_pong", "control_step_costs", "core", "storage_cost"]
 
 PERIOD = 1e-3  # s, the loop's sampling period
 BATCH_SIZES = (1, 32, 256, 1024)  # runs per batch of the core section's ladder
@@ -112,6 +114,49 @@ def core() -> None:
         wall = time.perf_counter() - started
         rate = n * BATCH_DURATION / wall
         print(f"  {n:>6}{wall:>10.2f}{rate:>18.1f}{rate / scalar_rate:>15.2f}")
+
+
+STORAGE_SECONDS = 10.0  # s of the graph's recorded traffic written by the storage section
+ROSBAG2_CHUNK_SIZE = 768 * 1024  # bytes, rosbag2 mcap storage's default chunk size
+
+
+def storage_cost() -> None:
+    """Print what the recorder's chunking costs: the writer's CPU per message and the data a
+    ``kill -9`` can lose, ours (32 KiB chunks closed after 50 ms at most) against rosbag2's
+    default chunk, for the graph's five per-sample topics at 1 kHz. No ROS graph: the
+    messages are serialized by rclpy and written by :class:`~hosm_ros.bag.BagWriter`."""
+    from hosm_ros_msgs.msg import ActuatorState, ControllerStatus, PlantTruth, Reference, ValveCommand
+    from rclpy.serialization import serialize_message
+
+    from .analysis import EXPECTED_TYPES
+    from .bag import BagWriter
+    from .bag.writer import CHUNK_SIZE, MAX_CHUNK_AGE_S
+
+    data = {topic: serialize_message(cls()) for topic, cls in (
+        ("/actuator/state", ActuatorState), ("/actuator/command", ValveCommand), ("/reference", Reference),
+        ("/controller/status", ControllerStatus), ("/plant/truth", PlantTruth))}
+    n = int(STORAGE_SECONDS / PERIOD)
+    print(f"storage: the recorder's writer, {len(data)} topics x 1 kHz ({sum(map(len, data.values()))} bytes "
+          f"of CDR a sample), {STORAGE_SECONDS:g} s of traffic")
+    for label, chunk, age in ((f"ours, {CHUNK_SIZE // 1024} KiB / {MAX_CHUNK_AGE_S * 1e3:g} ms", CHUNK_SIZE,
+                               MAX_CHUNK_AGE_S),
+                              (f"rosbag2's default, {ROSBAG2_CHUNK_SIZE // 1024} KiB", ROSBAG2_CHUNK_SIZE, 1e9)):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "storage.mcap"
+            writer = BagWriter(path, chunk_size=chunk, max_chunk_age_s=age)
+            for topic in data:
+                writer.add_topic(topic, EXPECTED_TYPES[topic])
+            started = time.process_time()
+            for k in range(n):
+                ns = k * 1_000_000
+                for topic, payload in data.items():
+                    writer.add(topic, ns, payload, ns)
+            writer.close()
+            cpu = time.process_time() - started
+            rate = path.stat().st_size / STORAGE_SECONDS  # bytes per second of traffic
+        lost = min(chunk / rate, age)  # the open chunk: what a kill -9 loses at most, s
+        print(f"  {label}: {cpu / (n * len(data)) * 1e6:.2f} us CPU a message, {100 * cpu / STORAGE_SECONDS:.1f} % "
+              f"of a core at this rate; a kill -9 loses at most {lost * 1e3:.0f} ms")
 
 
 def _pong(tuned: bool) -> int:
@@ -271,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     core()
     if args.core_only:
         return 0
+    storage_cost()
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never off this machine
     for tuned, name in ((False, "bare rclpy (timer, rclpy.spin)"), (True, "tuned as the loop's nodes")):
         floor = ping_pong(args.duration, tuned)
