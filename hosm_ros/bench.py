@@ -303,6 +303,36 @@ def _graph(timing: str, duration: float | None, bag: Path) -> dict:
     return {"wall_s": wall, "analysis": analyze_bag(bag)}
 
 
+class MachineLoad:
+    """The machine's CPU time between ``with`` entry and exit, from ``/proc/stat``: the share
+    the hypervisor stole and the share left idle (the run's context: a figure measured
+    while the host took the vCPUs away says more about the host than about the code)."""
+
+    FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+    def __enter__(self) -> "MachineLoad":
+        self._start = self._read()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        end = self._read()
+        d = [b - a for a, b in zip(self._start, end)] if self._start and end else []
+        total = sum(d)
+        self.share = {name: v / total for name, v in zip(self.FIELDS, d)} if total > 0 else None
+
+    @staticmethod
+    def _read() -> list[int] | None:
+        try:
+            return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+        except (OSError, ValueError):
+            return None
+
+    def describe(self) -> str:
+        if self.share is None:
+            return "machine load not measurable here"
+        return f"machine meanwhile: {100 * self.share['steal']:.0f} % stolen by the host, {100 * self.share['idle']:.0f} % idle"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
@@ -319,8 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     storage_cost()
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never off this machine
     for tuned, name in ((False, "bare rclpy (timer, rclpy.spin)"), (True, "tuned as the loop's nodes")):
-        floor = ping_pong(args.duration, tuned)
-        print(f"floor, {name}: ping-pong, {floor['samples']} samples at {floor['rate_hz']:.1f} Hz")
+        with MachineLoad() as load:
+            floor = ping_pong(args.duration, tuned)
+        print(f"floor, {name}: ping-pong, {floor['samples']} samples at {floor['rate_hz']:.1f} Hz; {load.describe()}")
         print(
             f"  lost {floor['lost']}, answered within 1 ms {100 * floor['answered_within_period']:.2f} %, "
             f"round trip p50 {floor['rtt_p50_ms']:.3f} ms, p99 {floor['rtt_p99_ms']:.3f} ms, "
@@ -329,12 +360,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.skip_graph:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
-        rows = {}
+        rows, loads = {}, {}
         for timing in ("lockstep", "realtime"):
-            rows[timing] = _graph(timing, None, Path(tmp) / f"{timing}.mcap")
+            with MachineLoad() as loads[timing]:
+                rows[timing] = _graph(timing, None, Path(tmp) / f"{timing}.mcap")
     from .cli.analyze import format_report
 
-    print("graph: one Figure 2 cycle, SISO, 32 kg")
+    print("graph: one Figure 2 cycle, SISO, 32 kg; " + "; ".join(f"{t}: {load.describe()}" for t, load in loads.items()))
     print(format_report([(name, row["analysis"]) for name, row in rows.items()]))
     lock, real = (rows[t]["analysis"].metrics for t in ("lockstep", "realtime"))
     print(f"real-time max error / lock-step max error = {real.max_error_m / lock.max_error_m:.2f}")

@@ -35,6 +35,7 @@ import yaml
 pytest.importorskip("rclpy")
 bag_reader = pytest.importorskip("hosm_ros.bag.reader")
 
+from hosm_ros.bench import MachineLoad  # noqa: E402
 from hosm_ros.core.closedloop import simulate  # noqa: E402
 from hosm_ros.core.control import ControllerParams  # noqa: E402
 from hosm_ros.core.gains import load_gain_table  # noqa: E402
@@ -135,25 +136,11 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     assert (settings["gain_table"]["t_F_s"], settings["gain_table"]["epsilon_s"]) == (table.t_F, table.epsilon)
 
 
-def _cpu_times() -> list[int] | None:
-    """The machine's ``cpu`` line of /proc/stat (user, nice, system, idle, iowait, irq, softirq, steal)."""
-    try:
-        return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
-    except (OSError, ValueError):
-        return None
-
-
 def test_realtime_runs_and_tracks(tmp_path, ros_env):
-    before = _cpu_times()
-    bag, text = _bringup(tmp_path, ros_env, "--mode", "siso", "--timing", "realtime", "--duration",
-                         str(REALTIME_DURATION), timeout=120)
-    after = _cpu_times()
-    busy = ""
-    if before and after:
-        d = [b - a for a, b in zip(before, after)]
-        total = sum(d) or 1
-        busy = (f"; machine during the run: {100 * d[3] / total:.0f} % idle, "
-                f"{100 * d[7] / total:.0f} % stolen by the host")
+    with MachineLoad() as load:
+        bag, text = _bringup(tmp_path, ros_env, "--mode", "siso", "--timing", "realtime", "--duration",
+                             str(REALTIME_DURATION), timeout=120)
+    busy = "; " + load.describe()
     m = re.search(r"summary: (\d+) samples in [0-9.]+ s wall, (\d+) skipped.*?answered in period \d+ "
                   r"\(([0-9.]+) %\).*?command latency (p50 [^;]*)", text)
     assert m, text
