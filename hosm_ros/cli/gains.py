@@ -137,7 +137,7 @@ def main(argv=None) -> int:
         if args.print_table:
             print(f"# order: {table.order} Q: {gains.format_matrix(table.Q)} t_F: {table.t_F!r} "
                   f"epsilon: {table.epsilon!r} P_F: {gains.format_matrix(table.P_F)}")
-            print("\n".join(" ".join("%.17g" % v for v in row)
+            print("\n".join(" ".join(repr(v) for v in row.tolist())
                             for row in np.column_stack([table.tau, table.lambda_])))
         elif out:
             gains.save_gain_table(table, out, rho)

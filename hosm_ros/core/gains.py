@@ -1015,7 +1015,7 @@ def save_gain_table(table: GainTable, path, disturbance_ratio: float = DEFAULT_D
         ",".join(["tau"] + [f"l_{j + 1}" for j in range(m)]),
     ]
     data = np.column_stack([table.tau, table.lambda_])
-    lines += [",".join("%.17g" % v for v in row) for row in data]
+    lines += [",".join(repr(v) for v in row) for row in data.tolist()]  # shortest exact decimals
     with open(path, "w", encoding="utf-8", newline="\n") as f:
         f.write("\n".join(lines) + "\n")
 
