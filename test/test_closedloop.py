@@ -36,7 +36,10 @@ def test_siso_nominal_mass_beats_the_bench(table):
 def test_siso_light_mass_beats_the_bench(table):
     m = run(table, mass_factor=17 / 32)
     assert m.max_error_m < 2.7e-3
-    assert m.rest_max_error_m < 2.7e-3
+    assert m.within_limits and not m.diverged
+    # The bench's 17 kg rest max, 106 um, is not beaten (114 um: quantization, noise and
+    # stick-slip at rest; README "Results against the paper"): bounded, not claimed.
+    assert m.rest_max_error_m < 150e-6
 
 
 def test_mimo_nominal_mass_beats_the_bench(table):
