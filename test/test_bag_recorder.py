@@ -297,14 +297,20 @@ def test_sigkill_leaves_the_closed_chunks_readable(node, tmp_path):
     assert [m.sample for m in recovered] == samples
 
 
-@pytest.mark.parametrize('args, name', [
-    (['-p', 'queue_depth:=0'], 'queue_depth'),
-    (['-p', 'path:=/nonexistent_dir/x.mcap'], 'path'),
-    (['-p', "settings:='[1, 2]'"], 'settings'),
+@pytest.mark.parametrize('args, name, why', [
+    (['-p', 'queue_depth:=0'], 'queue_depth', ''),
+    (['-p', 'path:=/nonexistent_dir/x.mcap'], 'path', 'folder /nonexistent_dir does not exist'),
+    (['-p', 'path:=FILE/x.mcap'], 'path', 'is a file, not a folder'),
+    # Unwritable even for root (these machines run as root: a chmod would not stop it).
+    (['-p', 'path:=/sys/x.mcap'], 'path', 'Permission denied'),
+    (['-p', "settings:='[1, 2]'"], 'settings', ''),
 ])
-def test_bad_parameter_exits_2_naming_it(tmp_path, args, name):
+def test_bad_parameter_exits_2_naming_it(tmp_path, args, name, why):
+    (tmp_path / 'afile').write_text('')
+    args = [a.replace('FILE', str(tmp_path / 'afile')) for a in args]
     result = subprocess.run([str(RECORDER), '--ros-args', '-p', f'path:={tmp_path}/y.mcap', *args],
                             env=dict(os.environ), capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stdout + result.stderr
     assert re.search(rf'invalid parameter {name}: ', result.stderr), result.stderr
+    assert why in result.stderr
     assert not (tmp_path / 'y.mcap').exists()

@@ -169,7 +169,8 @@ def _check_path(text: str, storage: str = "file") -> Path:
                                      "directory, not an .mcap file")
     folder = path.parent.resolve()
     if not folder.is_dir():
-        raise ParameterError("path", f"folder {folder} does not exist (path = {text!r})")
+        what = "is a file, not a folder" if folder.exists() else "does not exist"
+        raise ParameterError("path", f"folder {folder} {what} (path = {text!r})")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise ParameterError("path", f"folder {folder} is not writable (path = {text!r})")
     if path.exists():
