@@ -66,12 +66,15 @@ Diagnostics
     publisher; ERROR once a write failed. The recorder records its own reports.
 
 Stopping
-    SIGINT and SIGTERM: rclpy's handlers (installed for both) shut the context down
-    and wake the executor at once; the small Python handlers installed before
-    ``rclpy.init`` (which rclpy chains to) only note which signal came, so no
-    ``KeyboardInterrupt`` can cut a callback in half. The file is then closed with
-    its summary; exit status 0. An exception in a callback still closes the file
-    (``finally``) and exits non-zero. Invalid parameters (an unwritable or existing
+    SIGINT and SIGTERM: small Python handlers note which signal came (rclpy installs
+    none), so no ``KeyboardInterrupt`` can cut a callback in half; the loop stops
+    within one wait (25 ms, the chunk timer), the file is closed with its summary
+    while the node and the middleware still run, and only then is the node
+    destroyed; exit status 0. (With rclpy's own handlers the context went down
+    first and the node was destroyed before the file was closed: once, in a full
+    test run, a recorder given SIGINT never logged its close and was killed 20 s
+    later with its file incomplete; where it hung was not found.)
+    An exception in a callback still closes the file (``finally``) and exits non-zero. Invalid parameters (an unwritable or existing
     path included): exit status 2. A SIGKILL loses the open chunk only (see
     :mod:`hosm_ros.bag.writer`).
 
@@ -558,26 +561,31 @@ class BagRecorder(Node):
         log.info(f"closed {self._path} ({sum(self._writer.message_counts.values())} messages{files})")
 
 
-def spin_batched(executor: SingleThreadedExecutor, pause: float) -> None:
-    """``executor.spin()``, with a ``pause`` (s) after each callback.
+def spin_batched(executor: SingleThreadedExecutor, pause: float, stop: list) -> None:
+    """``executor.spin()``, with a ``pause`` (s) after each callback, until ``stop`` is
+    not empty (a signal noted) or the context is shut down.
 
     A wait of the rclpy executor costs ~0.1 ms of Python whatever it returns; woken
     per message, 5 kHz of messages take half a core. Pausing lets the messages queue
     in the middleware (the subscriptions keep ``queue_depth``; the publishers'
     history is released as soon as the middleware has the sample), and each callback
-    then takes its whole queue: one wait per batch. Returns when the context is shut
-    down (``ExternalShutdownException`` from ``spin_once``).
+    then takes its whole queue: one wait per batch. A signal is seen within one wait:
+    the chunk timer's period at most.
     """
     context = executor.context
-    while context.ok():
+    while context.ok() and not stop:
         executor.spin_once(timeout_sec=GRAPH_PERIOD)
         if pause > 0.0:
             time.sleep(pause)
 
 
 def main(args=None):
-    _received = note_signals()  # before rclpy.init, so its handlers chain to these
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
+    # SIGINT and SIGTERM are only noted (rclpy installs no handler of its own): the loop
+    # then stops, the file is closed while the node and the middleware still run, and
+    # only then is the node destroyed. A middleware slow to let go of the node (after a
+    # crashed peer, say) can no longer keep a recording from being completed.
+    _received = note_signals()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     logger = rclpy.logging.get_logger(NODE_NAME)
     node = None
     status = 0
@@ -585,7 +593,7 @@ def main(args=None):
         node = BagRecorder()
         executor = SingleThreadedExecutor()  # EventsExecutor refuses (data, info) callbacks
         executor.add_node(node)
-        spin_batched(executor, node.batch_pause)
+        spin_batched(executor, node.batch_pause, _received)
     except ParameterError as exc:
         logger.error(f"invalid parameter {exc}")
         status = 2
@@ -609,11 +617,9 @@ def main(args=None):
             if _received and node.write_error is None:
                 node.stop_reason = _received[0]
             try:
-                # First: with the node gone its logger no longer tries /rosout, whose
-                # publisher died with the context ("Failed to publish log message").
-                node.destroy_node()
+                node.close(logger)  # first: the recording complete, whatever comes next
             finally:
-                node.close(logger)
+                node.destroy_node()
             if node.write_error is not None:
                 status = EXIT_WRITE_FAILED
         rclpy.try_shutdown()
