@@ -346,17 +346,12 @@ class Bringup:
             rclpy.try_shutdown()
 
     def _missing_endpoints(self, node) -> list[str]:
+        """What the graph lacks yet, by topic: a node of each name among the endpoints of
+        each topic it needs. (Asked by node, rcl answers for the first node of that name,
+        and a stale one, a node of a process gone or another test's, left bring-up
+        waiting a minute for an endpoint the live node had.)"""
         names = {n for n, ns in node.get_node_names_and_namespaces() if ns == "/"}
         missing = []
-
-        def topics(kind, name):
-            query = (node.get_subscriber_names_and_types_by_node if kind == "sub"
-                     else node.get_publisher_names_and_types_by_node)
-            try:
-                return {t for t, _ in query(name, "/")}
-            except Exception:  # the node vanished between the two queries
-                return set()
-
         want = {
             "controller": (("sub", "/actuator/state"), ("sub", "/reference"), ("pub", "/actuator/command"),
                            ("pub", "/controller/status")),
@@ -369,9 +364,9 @@ class Bringup:
             if name not in names:
                 missing.append(f"node {name}")
                 continue
-            have = {"sub": topics("sub", name), "pub": topics("pub", name)}
             for kind, topic in needs:
-                if topic not in have[kind]:
+                query = node.get_subscriptions_info_by_topic if kind == "sub" else node.get_publishers_info_by_topic
+                if not any(e.node_name == name and e.node_namespace == "/" for e in query(topic)):
                     missing.append(f"{name} {'subscribed to' if kind == 'sub' else 'publishing'} {topic}")
         return missing
 
