@@ -73,6 +73,7 @@ reference:
     sampling_period: 0.001      # s, T of the reference samples: the simulator's
     lookahead: 0.05             # s, how far ahead of its instant a sample is published
     start_delay: 0.0            # s, initial rest before the task (whole periods)
+    wait_for_subscribers: 0     # real time: publish once /reference has this many subscriptions
 
 bag_recorder:
   ros__parameters:

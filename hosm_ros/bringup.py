@@ -255,7 +255,9 @@ class Bringup:
             "bag_recorder": {**sim_time},
             "controller": {"mode": a.mode, **sim_time,
                            **({} if lockstep or not a.rt_priority else {"realtime_priority": a.rt_priority})},
-            "reference": {**sim_time},
+            # Real time: no reference goes out before the controller and the recorder
+            # subscribe (a late subscription gets only the last 200 and counts the rest lost).
+            "reference": {**sim_time, **({} if lockstep else {"wait_for_subscribers": 1 + (not a.no_bag)})},
             "plant_simulator": sim,
         }
         if self.bag is not None:

@@ -404,6 +404,43 @@ def test_reference_lockstep_samples(graph):
         node.destroy_node()
 
 
+class _CountingCapture(_Capture):
+    """A publisher stand-in whose subscription count the test sets."""
+
+    subscriptions = 0
+
+    def get_subscription_count(self):
+        return self.subscriptions
+
+
+def test_reference_waits_for_its_subscribers_in_real_time(graph):
+    """Real time, wait_for_subscribers = 2: nothing goes out with one subscription (a
+    late one would get only the last 200 and count the rest lost); with two, samples
+    from now on; the first state starts it without them (the loop runs)."""
+    from hosm_ros.nodes.reference import ReferenceNode
+
+    for trigger in ("subscribers", "state"):
+        node = ReferenceNode(parameter_overrides=[Parameter("wait_for_subscribers", value=2)])
+        try:
+            capture = node.reference_pub = _CountingCapture()
+            capture.subscriptions = 1
+            node._on_publish_timer()
+            assert capture.messages == [] and node._start_ns is None
+            before = time.time_ns()
+            if trigger == "subscribers":
+                capture.subscriptions = 2
+                node._on_publish_timer()
+            else:
+                node._on_first_state(_state(0, before))
+                node._on_publish_timer()
+            first = capture.messages[0]
+            assert first.sample == 0
+            assert first.header.stamp.sec * 1_000_000_000 + first.header.stamp.nanosec >= before - 1_000_000
+            assert len(capture.messages) >= 50  # the look-ahead, 50 ms at 1 ms
+        finally:
+            node.destroy_node()
+
+
 def test_config_files_resolve():
     assert config_file("hosm.yaml").is_file()
     assert config_file("gains_default.csv").is_file()

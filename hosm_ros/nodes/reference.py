@@ -22,7 +22,9 @@ Timing
         discovered late would miss ticks, and the loop would wait for a
         reference that never comes.)
     real time
-        start = the node's start, rounded down to the T grid of the system clock
+        start = the node's start (with ``wait_for_subscribers``: the moment that many
+        subscriptions are there, or the first state, whichever comes first), rounded
+        down to the T grid of the system clock
         (the simulator uses the same grid, so stamps match exactly); a wall timer
         publishes up to now + lookahead every ``PUBLISH_PERIOD``: the initial
         rest until the first ``/actuator/state`` sample arrives (the loop runs; the
@@ -87,6 +89,9 @@ SPECS = [
               min=0.0, max=10.0),
     ParamSpec("start_delay", float, 0.0, "s", "initial rest before the task starts (rounded to "
               "whole periods)", min=0.0, max=1e5),
+    ParamSpec("wait_for_subscribers", int, 0, "", "real time: publish nothing until /reference has this "
+              "many subscriptions (the controller, the recorder), or the first state arrives; 0 = at once",
+              min=0, max=100),
 ]
 _TRAJECTORY_FIELDS = ("y_low", "y_high", "v_max", "a_max", "rest_initial", "rest_middle", "rest_final",
                       "cycles", "p_center", "kappa")
@@ -137,7 +142,9 @@ class ReferenceNode(Node):
                                                        qos.STATE_LATEST)
         else:
             self.delay = None  # the task waits for the first state sample
-            self._start(time.time_ns() // self.period_ns * self.period_ns)
+            self._wait_for = v["wait_for_subscribers"]
+            if not self._wait_for:
+                self._start(time.time_ns() // self.period_ns * self.period_ns)
             self._timer = self.create_timer(PUBLISH_PERIOD, self._on_publish_timer)
             # Only until the first sample (then destroyed): when the loop really runs.
             self._state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_first_state,
@@ -168,9 +175,17 @@ class ReferenceNode(Node):
         self._publish_until(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
     # -- real time -------------------------------------------------------------------
+    def _start_now(self, why: str) -> None:
+        """Real time: the samples start now (on the T grid of the system clock)."""
+        self._start(time.time_ns() // self.period_ns * self.period_ns)
+        self.get_logger().info(f"publishing from now: {why}")
+
     def _on_first_state(self, msg: ActuatorState) -> None:
         if self.delay is not None:
             return
+        if self._start_ns is None:  # still waiting for subscribers: the loop runs without them
+            self._start_now(f"state sample {msg.sample} arrived with {self.reference_pub.get_subscription_count()} "
+                            f"of {self._wait_for} subscription(s) on /reference")
         # The loop runs: the task starts start_delay after the later of this node's start
         # and the plant's sample 0 (this sample's stamp less `sample` periods: the same
         # instant however late this node saw the stream), and after the initial-rest
@@ -186,6 +201,14 @@ class ReferenceNode(Node):
                                f"this node's start and the plant's sample 0{late}")
 
     def _on_publish_timer(self) -> None:
+        if self._start_ns is None:
+            # Until every subscription is there, publish nothing: a subscription matched
+            # later would get only the last qos.REFERENCE.depth samples and count the
+            # earlier ones lost (the recorder's "lost (QoS)").
+            count = self.reference_pub.get_subscription_count()
+            if count < self._wait_for:
+                return
+            self._start_now(f"{count} subscription(s) on /reference")
         self._publish_until(time.time_ns())
 
     # -- diagnostics -----------------------------------------------------------------
@@ -195,14 +218,15 @@ class ReferenceNode(Node):
         the samples published, where the task is."""
         d = self._window.delta({"published": self._next})
         ahead_ms = float("nan")
-        if self._next > 0 and not self.lockstep:
+        if self._next > 0 and not self.lockstep and self._start_ns is not None:
             ahead_ms = ((self._start_ns + (self._next - 1) * self.period_ns) - time.time_ns()) * 1e-6
-        task = ("waiting for the first state sample" if self.delay is None
+        task = ("waiting for subscribers on /reference" if self._start_ns is None
+                else "waiting for the first state sample" if self.delay is None
                 else f"task from reference sample {self.delay}")
         values = {"samples_published": self._next, "rate_hz": self._window.rate(d["published"]),
                   "lookahead_ms": self.lookahead_ns * 1e-6, "ahead_ms": ahead_ms,
                   "task_duration_s": self.trajectory.duration, "task": task}
-        if not self.lockstep and ahead_ms < LATE_AHEAD * 1e3:
+        if not self.lockstep and self._start_ns is not None and ahead_ms < LATE_AHEAD * 1e3:
             return Report(WARN, f"publishing late: the newest sample is {ahead_ms:.1f} ms ahead "
                                 f"(look-ahead {self.lookahead_ns * 1e-6:g} ms)", values)
         return Report(OK, task, values)
