@@ -336,7 +336,7 @@ class MachineLoad:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
-    ap.add_argument("--skip-graph", action="store_true", help="the core section and the ping-pong floor only")
+    ap.add_argument("--skip-graph", action="store_true", help="the core, storage and ping-pong floor sections only")
     ap.add_argument("--core-only", action="store_true", help="the core section only (no ROS)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tuned", action="store_true", help=argparse.SUPPRESS)

@@ -7,8 +7,9 @@ Jazzy wheels): a ``diagnostic_msgs/DiagnosticArray`` on the absolute topic
 one status named ``"<node name>: <task>"``, a level (OK / WARN / ERROR), a
 one-line message and key-value pairs with their units in the key
 (``latency_p99_ms``), and always ``cpu_percent``, the process's CPU use since
-the previous report (% of one core), and ``report_period_s``, the time since it. ``rqt_robot_monitor``, Foxglove's diagnostics panel and
-``bag_recorder`` read it as they read any ROS 2 node's.
+the previous report (% of one core), and ``report_period_s``, the time since it.
+``rqt_robot_monitor``, Foxglove's diagnostics panel and ``bag_recorder`` read it as
+they read any ROS 2 node's.
 
 Each node passes a function returning a :class:`Report`; :class:`Diagnostics`
 calls it from a 1 Hz timer on the steady clock (so that a lock-step node on

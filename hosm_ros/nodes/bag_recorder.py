@@ -73,10 +73,10 @@ Stopping
     destroyed; exit status 0. (With rclpy's own handlers the context went down
     first and the node was destroyed before the file was closed: once, in a full
     test run, a recorder given SIGINT never logged its close and was killed 20 s
-    later with its file incomplete; where it hung was not found.)
-    An exception in a callback still closes the file (``finally``) and exits non-zero. Invalid parameters (an unwritable or existing
-    path included): exit status 2. A SIGKILL loses the open chunk only (see
-    :mod:`hosm_ros.bag.writer`).
+    later with its file incomplete; where it hung was not found.) An exception in a
+    callback still closes the file (``finally``) and exits non-zero. Invalid
+    parameters (an unwritable or existing path included): exit status 2. A SIGKILL
+    loses the open chunk only (see :mod:`hosm_ros.bag.writer`).
 
 Write failures
     A full disk (``ENOSPC``), a file size limit (``EFBIG``) or an I/O error stops the
