@@ -144,7 +144,7 @@ class ReferenceNode(Node):
             self.delay = None  # the task waits for the first state sample
             self._wait_for = v["wait_for_subscribers"]
             if not self._wait_for:
-                self._start(time.time_ns() // self.period_ns * self.period_ns)
+                self._start_now()
             self._timer = self.create_timer(PUBLISH_PERIOD, self._on_publish_timer)
             # Only until the first sample (then destroyed): when the loop really runs.
             self._state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_first_state,
@@ -175,10 +175,12 @@ class ReferenceNode(Node):
         self._publish_until(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
     # -- real time -------------------------------------------------------------------
-    def _start_now(self, why: str) -> None:
-        """Real time: the samples start now (on the T grid of the system clock)."""
+    def _start_now(self, why: str = "") -> None:
+        """Real time: the samples start now (on the T grid of the system clock); ``why``, if
+        given, is logged."""
         self._start(time.time_ns() // self.period_ns * self.period_ns)
-        self.get_logger().info(f"publishing from now: {why}")
+        if why:
+            self.get_logger().info(f"publishing from now: {why}")
 
     def _on_first_state(self, msg: ActuatorState) -> None:
         if self.delay is not None:
