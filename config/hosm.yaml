@@ -23,6 +23,7 @@ plant_simulator:
     graph_timeout: 0.0          # s, exit 1 if the graph is not connected by then; 0 = wait forever
     settle_time: 0.2            # s (wall), wait after the graph is connected, before sample 0
     realtime_priority: 0        # realtime: SCHED_FIFO priority (1 .. 98); 0 = normal scheduling
+    spin_time: 0.00015          # s, realtime: spin on the CPU this long before each sample instant (0 .. 0.1); 0 = sleep to it
     progress_period: 1.0        # s (wall) between progress log lines; 0 = none
     mass_factor: 1.0            # moving mass / 32 kg (Table 1: 17-47 kg); 0.01 .. 100
     viscous_factor: 1.0         # viscous friction / 140 N/(m/s) (Table 1: 0.8-1.2)

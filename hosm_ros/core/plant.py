@@ -453,6 +453,15 @@ class Plant:
         self.sample += 1
         self.t = self.sample * p.sampling_period
 
+    def snapshot(self) -> tuple:
+        """The dynamic state (``x``, ``u``, ``sample``, ``t``), for :meth:`restore`; not the
+        sensor noise generator. ``step`` replaces ``x``, never changes it in place."""
+        return self.x, self.u, self.sample, self.t
+
+    def restore(self, snapshot: tuple) -> None:
+        """Back to a state :meth:`snapshot` returned."""
+        self.x, self.u, self.sample, self.t = snapshot
+
     # Sensors -----------------------------------------------------------------
     def measure(self) -> Measurement:
         """Sample the sensors now: noise and quantization as on the bench."""

@@ -23,8 +23,11 @@ Timing (parameter ``timing``)
         Wall clock: sample k at t_k = t_0 + k T (t_0 on the T grid of the system
         clock), absolute deadlines so that late wake-ups do not accumulate. Each
         period is integrated in ``substeps`` RK4 steps, and a command applies from
-        the first substep that starts after it arrived (``received_timestamp``):
-        typically 0.4-0.6 ms after the state it answers, as on a bench. The last
+        the first substep that starts at or after its arrival (``received_timestamp``):
+        typically 0.4-0.6 ms after the state it answers, as on a bench. (Each
+        period is integrated ahead, as soon as the state before it is out, and
+        again from where a command lands, so that a state goes out at its instant:
+        :mod:`hosm_ros.drivers.timed_plant`.) The last
         command is held otherwise, for at most ``command_timeout`` from its
         arrival: from the first substep that starts later, the plant gets the
         safe command (0 V), counted with the silence before it (the watchdog of
@@ -71,11 +74,9 @@ the last answer, logs a summary and exits with status 0.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from bisect import bisect_left, bisect_right
-from dataclasses import replace
 
 from hosm_ros_msgs.msg import ActuatorState, PlantTruth, ValveCommand
 from rclpy.duration import Duration
@@ -87,7 +88,8 @@ from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.diagnostics import (ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, count_values,
                                   percentile_values)
-from hosm_ros.drivers.safety import APPLIED, RETRACTED, SAFE_COMMAND, CommandWatchdog, command_valid, command_verdict
+from hosm_ros.drivers.safety import APPLIED, SAFE_COMMAND, CommandWatchdog, command_valid
+from hosm_ros.drivers.timed_plant import TimedPlant
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
                                      apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
@@ -121,6 +123,9 @@ SPECS = [
               "after this long (0: wait forever)", min=0.0, max=3600.0),
     ParamSpec("settle_time", float, 0.2, "s", "wall time to wait once the graph is connected, "
               "before sample 0", min=0.0, max=60.0),
+    ParamSpec("spin_time", float, 150e-6, "s", "realtime: how long before each sample instant the loop "
+              "stops sleeping and spins on the CPU, so that the state goes out at its instant (0: sleep "
+              "until the instant)", min=0.0, max=0.1, read_only=True),
     ParamSpec("realtime_priority", int, 0, "", "realtime: SCHED_FIFO priority of the node's threads "
               "(0: normal scheduling; needs root or CAP_SYS_NICE)", min=0, max=98, read_only=True),
     ParamSpec("progress_period", float, 1.0, "s", "wall time between progress log lines "
@@ -200,12 +205,11 @@ class PlantSimulator(Node):
         # Lock-step: the sample whose answer is awaited, and the answer.
         self._expected = -1
         self._answer: tuple[float, float] | None = None
-        # Real time: commands received, (received_ns, sample, u_p, u_n), in arrival order.
-        self._inbox: list[tuple[int, int, float, float]] = []
+        # Real time: the plant, integrated ahead of the commands (built when the loop starts).
+        self._timed: TimedPlant | None = None
         self._published = -1  # last sample published
         self._skipped: list[int] = []  # samples skipped (not published), ascending
-        self._in_force = -1  # sample answered by the command in force (real time)
-        self._u = SAFE_COMMAND  # V, what the plant gets
+        self._u = SAFE_COMMAND  # V, what the plant gets (lock-step; real time: self._timed.u)
         # ns on the system clock (reception stamps, substep instants); real time only
         self.watchdog = CommandWatchdog(round(v["command_timeout"] * 1e9))
         # "missing": published samples that no applied command answered (counted when a newer
@@ -259,7 +263,7 @@ class PlantSimulator(Node):
                 self.counts["ignored"] += 1
             return
         received = (info or {}).get("received_timestamp") or time.time_ns()
-        self._inbox.append((received, msg.sample, msg.u_p, msg.u_n))
+        self._timed.receive(received, msg.sample, msg.u_p, msg.u_n, self._published)
 
     def _wait(self, timeout_ns: float) -> None:
         """Handle the commands that arrive within ``timeout_ns`` (see :mod:`.spinning`)."""
@@ -271,13 +275,18 @@ class PlantSimulator(Node):
         return super().destroy_node()
 
     # -- publishing ------------------------------------------------------------------
-    def _publish(self, plant: Plant, k: int, stamp_ns: int) -> None:
+    def _publish(self, plant: Plant, k: int, stamp_ns: int, spin_until_ns: int = 0) -> int:
+        """State k (then /clock, truth k) of ``plant``; the state at ``spin_until_ns`` of the
+        system clock, spinning until then (0: at once). Returns when the state was out (ns)."""
         m = plant.measure()
         s = self._state
         set_stamp(s, stamp_ns)
         s.sample = k
         s.position, s.velocity, s.pressure_p, s.pressure_n = m.position, m.velocity, m.pressure_p, m.pressure_n
+        while time.time_ns() < spin_until_ns:
+            pass
         self.state_pub.publish(s)  # first: what the loop waits on
+        out_ns = time.time_ns()
         if self.clock_pub is not None:
             c = self._clock_msg
             c.clock.sec, c.clock.nanosec = s.header.stamp.sec, s.header.stamp.nanosec
@@ -292,6 +301,7 @@ class PlantSimulator(Node):
         g.u_p_applied, g.u_n_applied = tr.u_p_applied, tr.u_n_applied
         self.truth_pub.publish(g)
         self._published = k
+        return out_ns
 
     def _progress(self, k: int, wall_start: float, last: list[float]) -> None:
         period = self.values["progress_period"]
@@ -388,72 +398,50 @@ class PlantSimulator(Node):
         sk = self._skipped
         return b - a - 1 - (bisect_left(sk, b) - bisect_right(sk, a))
 
-    def _take(self, received: int, sample: int, u_p: float, u_n: float, t0: int) -> None:
-        """Real time: one command from the inbox, in arrival order, at its substep."""
+    def _on_taken(self, verdict: str, received: int, sample: int, previous: int, resumed: float | None) -> None:
+        """Real time: the counts of a command the plant took (TimedPlant's ``on_command``)."""
         c = self.counts
-        verdict = command_verdict(sample, u_p, u_n, in_force=self._in_force, published=self._published,
-                                  u_max=self.values["u_max"], safe_now=self._u == SAFE_COMMAND)
         if verdict == APPLIED:
             T = self.period_ns
-            latency = (received - (t0 + sample * T)) * 1e-9
+            latency = (received - (self._timed.t0_ns + sample * T)) * 1e-9
             self._latency.append(latency)
             self._window_latency.append(latency)
-            c["answered" if received <= t0 + (sample + 1) * T else "late"] += 1
-            c["missing"] += self._published_between(self._in_force, sample)
-            self._u, self._in_force = (u_p, u_n), sample
-            silence = self.watchdog.command(received)
-            if silence is not None:
+            c["answered" if received <= self._timed.t0_ns + (sample + 1) * T else "late"] += 1
+            c["missing"] += self._published_between(previous, sample)
+            if resumed is not None:
                 self._loop_log.info("resumed", lambda: f"commands resumed (sample {sample}) after "
-                                                       f"{silence * 1e3:.1f} ms")
-        elif verdict == RETRACTED:
-            self._u = SAFE_COMMAND
-            c["retracted"] += 1
-            self.watchdog.command(received)
+                                                       f"{resumed * 1e3:.1f} ms")
         else:
-            c[verdict] += 1  # ignored
+            c[verdict] += 1  # retracted, ignored
+
+    def _on_trip(self, silence: float) -> None:
+        in_force = self._timed.in_force
+        self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied "
+                                      f"answered sample {in_force}): safe command (0 V)")
 
     def _run_realtime(self, executor) -> None:
-        p = self.params
-        substeps = p.substeps
-        # One RK4 step per call: the same arithmetic as Plant.step (h = T / substeps),
-        # so that a command can take effect at any substep boundary.
-        plant = Plant(replace(p, sampling_period=p.sampling_period / substeps, substeps=1))
         T = self.period_ns
-        h = T / substeps
-        wd = self.watchdog
         t0 = (time.time_ns() // T + 1) * T  # on the T grid of the system clock, as the reference
+        # Integrated ahead: each period as soon as its first state is out, again from where a
+        # command lands (hosm_ros.drivers.timed_plant), so that state k is ready at t_k.
+        timed = self._timed = TimedPlant(self.params, t0, self.watchdog, self.values["u_max"],
+                                         on_trip=self._on_trip, on_command=self._on_taken)
         self._wall_start = start = time.monotonic()
         last = [start]
-
-        def wait_until(t_ns: int) -> None:
-            while (left := t_ns - time.time_ns()) > 0:
-                self._wait(left)
-
-        def take_commands(until_ns: float) -> None:
-            inbox = self._inbox
-            while inbox and inbox[0][0] <= until_ns:
-                self._take(*inbox.pop(0), t0)
-
+        # Sleep until spin_time before t_k, then stay on the CPU: the last substep's commands
+        # taken (those up to t_k - h), the period ended and the state measured, spin to t_k
+        # and publish. On these VMs the first 50 us after a wake-up run 3-6 x slower.
+        spin = round(self.values["spin_time"] * 1e9)
+        h = T / self.params.substeps
         k = 0
         while True:
             t_k = t0 + k * T
-            if k > 0:
-                # Period k-1, once its last substep has begun (t_k - h): substep j,
-                # from t_{k-1} + j h, with the newest command received before then,
-                # or the safe command if that one is older than command_timeout.
-                wait_until(t_k - int(h))
-                self._wait(0)  # woken late, the wait took nothing: what arrived is still queued
-                for j in range(substeps):
-                    t_j = t_k - T + j * h
-                    take_commands(t_j)
-                    silence = wd.expired(t_j)
-                    if silence is not None:
-                        self._u = SAFE_COMMAND
-                        in_force = self._in_force
-                        self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied "
-                                                      f"answered sample {in_force}): safe command (0 V)")
-                    plant.step(*self._u)
-            wait_until(t_k)
+            while (left := t_k - spin - time.time_ns()) > 0:
+                self._wait(left)  # commands are integrated as they come
+            while time.time_ns() <= t_k - h:
+                self._hot.take()  # spin_time > h: commands for the last substep still to come
+            self._hot.take()  # what arrived since the wait (which may have timed out late)
+            plant = timed.end_period() if k > 0 else timed.plant
             if self.samples is not None and k >= self.samples:
                 break
             if time.time_ns() - t_k > MAX_LAG_PERIODS * T and k + 1 != self.samples:
@@ -463,15 +451,12 @@ class PlantSimulator(Node):
                 self._skipped.append(k)
                 self._warn("overrun", lambda: f"overrun: {(time.time_ns() - t_k) * 1e-6:.1f} ms late at "
                                               f"sample {k}; skipping samples to catch up")
-                k += 1
-                self._steps = k
-                continue
-            self._publish(plant, k, t_k)
-            self._lateness.append((time.time_ns() - t_k) * 1e-9)
+            else:
+                self._lateness.append((self._publish(plant, k, t_k, spin_until_ns=t_k) - t_k) * 1e-9)
             k += 1
             self._steps = k
+            timed.integrate()
             self._progress(k, start, last)
-        take_commands(math.inf)
 
     # -- diagnostics -------------------------------------------------------------------
     def _report(self) -> Report:
@@ -479,6 +464,7 @@ class PlantSimulator(Node):
         or with more than one publisher on /actuator/command; WARN on a trip, a rejected,
         early, late or missing command or a skipped sample in the last second."""
         c, wd = self.counts, self.watchdog
+        u, in_force = (self._timed.u, self._timed.in_force) if self._timed is not None else (self._u, -1)
         totals = {**c, "published": self._steps - c["skipped"], "applied": c["answered"] + c["late"],
                   "watchdog_trips": wd.trips}
         d = self._window.delta(totals)
@@ -488,11 +474,11 @@ class PlantSimulator(Node):
                   **count_values(totals, d, ("published", "applied", "late", "missing", "rejected", "ahead",
                                              "ignored", "retracted", "watchdog_trips", "skipped")),
                   **percentile_values("command_latency", latency),
-                  "safe_now": self._u == SAFE_COMMAND, "watchdog_tripped": wd.tripped,
+                  "safe_now": u == SAFE_COMMAND, "watchdog_tripped": wd.tripped,
                   "command_timeout_ms": wd.timeout_ns * 1e-6,
-                  "last_trip_silence_ms": wd.silence_last * 1e3, "in_force_sample": self._in_force,
+                  "last_trip_silence_ms": wd.silence_last * 1e3, "in_force_sample": in_force,
                   "command_publishers": ", ".join(publishers) or "none"}
-        errors = [f"safe state: no command since sample {self._in_force} (watchdog, "
+        errors = [f"safe state: no command since sample {in_force} (watchdog, "
                   f"{wd.timeout_ns * 1e-6:g} ms)"] if wd.tripped else []
         if self.command_pubs.conflict:
             errors.append(self.command_pubs.describe())

@@ -88,20 +88,31 @@ class HotSubscriptions:
         if ws.get_ready_entities("guard_condition") or not self._context.ok():
             raise ExternalShutdownException()
         ready = ws.get_ready_entities("subscription")
-        count = 0
-        if ready:
-            for sub, with_info in zip(self._subs, self._with_info):
-                handle = sub.handle
-                if handle.pointer not in ready:
-                    continue
-                with handle:
-                    while (item := handle.take_message(sub.msg_type, sub.raw)) is not None:
-                        sub.callback(*item) if with_info else sub.callback(item[0])
-                        count += 1
+        count = self._take(ready) if ready else 0
         now = time.monotonic()
         if now - self._serviced >= SERVICE_PERIOD:
             self._serviced = now
             self._executor.spin_once(timeout_sec=0.0)
+        return count
+
+    def take(self) -> int:
+        """Run the callbacks of the messages already queued, without waiting; return how many.
+
+        An ``rcl_wait`` costs about 60 us of CPU here even with a zero timeout (the Fast DDS
+        RMW attaches and detaches a condition per entity on every call); an empty take 2-4 us.
+        """
+        return self._take(None)
+
+    def _take(self, ready) -> int:
+        count = 0
+        for sub, with_info in zip(self._subs, self._with_info):
+            handle = sub.handle
+            if ready is not None and handle.pointer not in ready:
+                continue
+            with handle:
+                while (item := handle.take_message(sub.msg_type, sub.raw)) is not None:
+                    sub.callback(*item) if with_info else sub.callback(item[0])
+                    count += 1
         return count
 
     def spin(self) -> None:
