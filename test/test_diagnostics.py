@@ -23,6 +23,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 
 from hosm_ros.core.errors import ParameterError  # noqa: E402
 from hosm_ros.diagnostics import CPU_KEY, ERROR, OK, SPAN_KEY, STALE, WARN, Diagnostics, Report, Window, worst  # noqa: E402
+from hosm_ros.nodes.reference import PUBLISH_PERIOD  # noqa: E402
 from hosm_ros.ros_params import READ_ONLY_REASON, ParamSpec, declare  # noqa: E402
 
 BIN = os.path.dirname(sys.executable)
@@ -199,13 +200,14 @@ def test_reference_reports_its_task(listener, tmp_path):
     finally:
         assert _stop(proc) == 0, out.read_text()
     # Real time, no state yet: it publishes the initial rest ahead and waits for the loop
-    # (WARN instead if its 20 ms timer ran late by more than 10 ms on a loaded machine).
+    # (WARN instead if its timer ran late by more than 10 ms on a loaded machine).
     assert first.level == WARN or "waiting for the first state sample" in first.message, first.message
     v = _values(second)
     assert float(v["lookahead_ms"]) == 50.0
     assert float(v["ahead_ms"]) <= 50.0 + 1.0, v  # never more than the look-ahead ahead
-    # 1 kHz of samples in bursts of 20: over a report period, within a burst of 1000 per s.
-    assert abs(float(v["rate_hz"]) - 1000.0) <= 20.0 / float(v[SPAN_KEY]) + 1.0, v
+    # 1 kHz of samples in bursts: over a report period, within a burst of 1000 per s.
+    burst = PUBLISH_PERIOD * 1000.0
+    assert abs(float(v["rate_hz"]) - 1000.0) <= burst / float(v[SPAN_KEY]) + 1.0, v
 
 
 def test_recorder_reports_its_recording(listener, tmp_path):

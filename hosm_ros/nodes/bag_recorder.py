@@ -33,13 +33,11 @@ What it does
 
 Cost
     A wait of the rclpy executor costs ~0.1 ms of Python, so the recorder avoids one
-    wait per message: the spin loop pauses :data:`BATCH_PAUSE` after each callback
-    (:func:`spin_batched`), and each callback takes, besides the message it was
-    given, every message already queued on its subscription (up to
-    :data:`DRAIN_MAX`). Measured on the 2-core machine, busy with other work: 5
-    topics x 1 kHz (3 publisher processes) use ~23 % of one core, 5 x 2 kHz ~36 %,
-    with no message lost. Under ``use_sim_time`` there is no pause (the log time is
-    ``now()`` at the take), which costs ~0.1 ms per message more.
+    wait per message: after each wait the spin loop takes every message already
+    queued on every subscription (up to :data:`DRAIN_MAX` each), then pauses
+    :data:`BATCH_PAUSE` (:func:`spin_batched`). Under ``use_sim_time`` there is no
+    pause (the log time is ``now()`` at the take), which costs ~0.1 ms per message
+    more.
 
 QoS
     keep last ``queue_depth``; reliable if every publisher seen offers reliable,
@@ -127,9 +125,9 @@ GRAPH_PERIOD = 0.5  # s, steady clock: graph poll for the topics not subscribed 
 STATUS_PERIOD = 5.0  # s, steady clock: one status line (never per message)
 RECORDING_METADATA = "hosm_ros_recording"  # MCAP metadata record with the counts
 DRAIN_MAX = 500  # messages a callback takes from its queue after the one it was given
-# s, pause of the spin loop after each callback (not under use_sim_time): the messages
-# of ~5 pauses queue up meanwhile and are taken in one go (see spin_batched).
-BATCH_PAUSE = 0.002
+# s, pause of the spin loop after each batch (not under use_sim_time): the messages of
+# every topic queue up meanwhile and are taken in one go (see spin_batched).
+BATCH_PAUSE = 0.005
 _U32 = 0xFFFFFFFF  # MCAP's sequence field is a uint32
 
 STORAGES = ("file", "directory")
@@ -318,6 +316,7 @@ class BagRecorder(Node):
         self.write_error: BagWriteError | None = None
         self._summary_logged = False
         self._stats: dict[str, _TopicStats] = {}
+        self._drains: list = []  # per topic: take what its subscription holds (see drain)
         self._waiting = [t for t in self._topics]
         self._t0 = time.monotonic()
         self._last_status = (self._t0, 0)
@@ -458,8 +457,7 @@ class BagRecorder(Node):
                     (info["publication_sequence_number"] or 0) & _U32)
                 stats.count += 1
 
-        def on_message(data, info):
-            record(data, info)
+        def drain():
             handle = stats.subscription.handle
             with handle:
                 for _ in range(DRAIN_MAX):
@@ -467,7 +465,18 @@ class BagRecorder(Node):
                     if taken is None:
                         break
                     record(*taken)
+
+        def on_message(data, info):
+            record(data, info)
+            drain()
+        self._drains.append(drain)
         return on_message
+
+    def drain(self) -> None:
+        """Record what every subscription holds (up to :data:`DRAIN_MAX` each), without a
+        wait: about 3 us per topic when empty, against ~0.1 ms for an executor wait."""
+        for drain in self._drains:
+            drain()
 
     # -- status and end ----------------------------------------------------------------
     def _report(self) -> Report:
@@ -561,21 +570,25 @@ class BagRecorder(Node):
         log.info(f"closed {self._path} ({sum(self._writer.message_counts.values())} messages{files})")
 
 
-def spin_batched(executor: SingleThreadedExecutor, pause: float, stop: list) -> None:
-    """``executor.spin()``, with a ``pause`` (s) after each callback, until ``stop`` is
-    not empty (a signal noted) or the context is shut down.
+def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: list) -> None:
+    """``executor.spin()`` in batches, until ``stop`` is not empty (a signal noted) or
+    the context is shut down: one executor wait (a callback, a timer, an event), then
+    every subscription's queue taken (:meth:`BagRecorder.drain`), then a pause of
+    ``node.batch_pause`` s.
 
     A wait of the rclpy executor costs ~0.1 ms of Python whatever it returns; woken
     per message, 5 kHz of messages take half a core. Pausing lets the messages queue
     in the middleware (the subscriptions keep ``queue_depth``; the publishers'
-    history is released as soon as the middleware has the sample), and each callback
-    then takes its whole queue: one wait per batch. A signal is seen within one wait:
-    the chunk timer's period at most.
+    history is released as soon as the middleware has the sample): one wait per
+    batch of every topic. A signal is seen within one wait: the chunk timer's period
+    at most.
     """
     context = executor.context
+    pause = node.batch_pause
     while context.ok() and not stop:
         executor.spin_once(timeout_sec=GRAPH_PERIOD)
         if pause > 0.0:
+            node.drain()
             time.sleep(pause)
 
 
@@ -593,7 +606,7 @@ def main(args=None):
         node = BagRecorder()
         executor = SingleThreadedExecutor()  # EventsExecutor refuses (data, info) callbacks
         executor.add_node(node)
-        spin_batched(executor, node.batch_pause, _received)
+        spin_batched(executor, node, _received)
     except ParameterError as exc:
         logger.error(f"invalid parameter {exc}")
         status = 2

@@ -516,7 +516,9 @@ class Controller(LifecycleNode):
         waited on alone (see :mod:`hosm_ros.nodes.spinning`), each wait ending at the
         state watchdog's deadline; the rest (diagnostics, parameter and lifecycle
         services) by ``executor``."""
-        hot = [self.reference_sub, self.state_sub] + [s for s in self.subscriptions if s.topic_name == "/clock"]
+        # The state first: a state and a burst of references ready together, the state is
+        # answered first (its reference came a look-ahead earlier; lock-step defers if not).
+        hot = [self.state_sub, self.reference_sub] + [s for s in self.subscriptions if s.topic_name == "/clock"]
         self._hot = HotSubscriptions(self, hot, executor)
         priority = self.values["realtime_priority"]
         if priority and not self.lockstep:

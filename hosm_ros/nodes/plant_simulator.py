@@ -265,9 +265,10 @@ class PlantSimulator(Node):
         received = (info or {}).get("received_timestamp") or time.time_ns()
         self._timed.receive(received, msg.sample, msg.u_p, msg.u_n, self._published)
 
-    def _wait(self, timeout_ns: float) -> None:
-        """Handle the commands that arrive within ``timeout_ns`` (see :mod:`.spinning`)."""
-        self._hot.spin_once(max(int(timeout_ns), 0))
+    def _wait(self, timeout_ns: float, serve: bool = True) -> None:
+        """Handle the commands that arrive within ``timeout_ns`` (see :mod:`.spinning`); with
+        ``serve``, the executor's turn (diagnostics, parameter services) if it is due."""
+        self._hot.spin_once(max(int(timeout_ns), 0), serve)
 
     def destroy_node(self):
         if self._hot is not None:
@@ -437,7 +438,7 @@ class PlantSimulator(Node):
         while True:
             t_k = t0 + k * T
             while (left := t_k - spin - time.time_ns()) > 0:
-                self._wait(left)  # commands are integrated as they come
+                self._wait(left, serve=False)  # commands are integrated as they come
             while time.time_ns() <= t_k - h:
                 self._hot.take()  # spin_time > h: commands for the last substep still to come
             self._hot.take()  # what arrived since the wait (which may have timed out late)
@@ -456,6 +457,7 @@ class PlantSimulator(Node):
             k += 1
             self._steps = k
             timed.integrate()
+            self._hot.serve()  # the executor's turn, when the next state is furthest away
             self._progress(k, start, last)
 
     # -- diagnostics -------------------------------------------------------------------

@@ -59,11 +59,14 @@ from hosm_ros.nodes.spinning import HotSubscriptions, run_node
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "reference"
-PUBLISH_PERIOD = 0.02  # s, real time: wall timer publishing the look-ahead (bursts of 20 at 1 kHz)
+# s, real time: wall timer publishing the look-ahead, in bursts of 5 at 1 kHz. The
+# controller takes a burst in one go (~15 us a sample); bursts of 20 (20 ms) held the
+# answer to a state arriving meanwhile by ~0.3 ms, every 20 ms.
+PUBLISH_PERIOD = 0.005
 LOOKAHEAD_SHARE = 0.75  # the look-ahead may use this share of the /reference queue
 # s: real time, the newest sample published less than this ahead of now is a WARN (the
-# timer runs PUBLISH_PERIOD late already; the controller needs the sample before its state)
-LATE_AHEAD = PUBLISH_PERIOD / 2
+# timer is late by that much; the controller needs the sample before its state)
+LATE_AHEAD = 0.01
 
 _D = TrajectoryParams()
 SPECS = [

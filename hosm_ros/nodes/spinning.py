@@ -71,8 +71,9 @@ class HotSubscriptions:
         self._with_info = [s._callback_type == Subscription.CallbackType.WithMessageInfo for s in self._subs]
         self._serviced = time.monotonic()
 
-    def spin_once(self, timeout_ns: int = FOREVER) -> int:
-        """Wait at most ``timeout_ns`` (-1: no limit); run the callbacks; return how many ran.
+    def spin_once(self, timeout_ns: int = FOREVER, serve: bool = True) -> int:
+        """Wait at most ``timeout_ns`` (-1: no limit); run the callbacks; return how many ran;
+        then, with ``serve``, :meth:`serve`.
 
         Raises
         ------
@@ -89,11 +90,18 @@ class HotSubscriptions:
             raise ExternalShutdownException()
         ready = ws.get_ready_entities("subscription")
         count = self._take(ready) if ready else 0
+        if serve:
+            self.serve()
+        return count
+
+    def serve(self) -> None:
+        """Let the node's executor serve the other entities once, if :data:`SERVICE_PERIOD`
+        has passed since it last did (a few hundred us: a loop with a deadline calls this
+        where it has time, and :meth:`spin_once` with ``serve`` false)."""
         now = time.monotonic()
         if now - self._serviced >= SERVICE_PERIOD:
             self._serviced = now
             self._executor.spin_once(timeout_sec=0.0)
-        return count
 
     def take(self) -> int:
         """Run the callbacks of the messages already queued, without waiting; return how many.
