@@ -208,7 +208,8 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
     ``rclpy.spin_once`` and the pong ``rclpy.spin``, as in the measurements of
     ``shared/notes/ros2-on-wheels.md``: what rclpy does out of the box.
     Tuned: both ends as the loop's nodes run (the ping on absolute 1 ms deadlines as
-    the simulator, waiting with :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
+    the simulator, spinning the last ``SPIN_TIME`` before each, waiting with
+    :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
     garbage collector frozen, ``SCHED_FIFO`` at hosm-bringup's priority where
     permitted; the pong with the controller's keep-last-1 state subscription):
     the best this stack does here, with no control law and no plant.
@@ -221,7 +222,7 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
 
     from . import qos
     from .bringup import RT_PRIORITY
-    from .nodes.spinning import HotSubscriptions, freeze_startup_objects, set_realtime_priority
+    from .nodes.spinning import SPIN_TIME, HotSubscriptions, freeze_startup_objects, set_realtime_priority
 
     pong = subprocess.Popen([sys.executable, "-m", "hosm_ros.bench", "--pong"] + (["--tuned"] if tuned else []),
                             start_new_session=True)
@@ -263,8 +264,12 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
             freeze_startup_objects()
             t0 = time.perf_counter() + 0.1
             for k in range(n + 200):  # 200 periods more for the last answers
-                while (left := t0 + k * PERIOD - time.perf_counter()) > 0:
-                    hot.spin_once(int(left * 1e9))
+                t_k = t0 + k * PERIOD
+                while (left := t_k - SPIN_TIME - time.perf_counter()) > 0:
+                    hot.spin_once(int(left * 1e9), serve=False)
+                hot.take()
+                while time.perf_counter() < t_k:  # as the simulator: spin to the instant
+                    pass
                 tick()
             hot.destroy()
         else:

@@ -90,8 +90,8 @@ from hosm_ros.diagnostics import (ERROR, OK, WARN, Diagnostics, PublisherCheck, 
                                   percentile_values)
 from hosm_ros.drivers.safety import APPLIED, SAFE_COMMAND, CommandWatchdog, command_valid
 from hosm_ros.drivers.timed_plant import TimedPlant
-from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
-                                     apply_realtime_priority, run_node, set_stamp)
+from hosm_ros.nodes.spinning import (SPIN_TIME, HotSubscriptions, LoopLogger, format_percentiles,
+                                     freeze_startup_objects, apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "plant_simulator"
@@ -123,7 +123,7 @@ SPECS = [
               "after this long (0: wait forever)", min=0.0, max=3600.0),
     ParamSpec("settle_time", float, 0.2, "s", "wall time to wait once the graph is connected, "
               "before sample 0", min=0.0, max=60.0),
-    ParamSpec("spin_time", float, 150e-6, "s", "realtime: how long before each sample instant the loop "
+    ParamSpec("spin_time", float, SPIN_TIME, "s", "realtime: how long before each sample instant the loop "
               "stops sleeping and spins on the CPU, so that the state goes out at its instant (0: sleep "
               "until the instant)", min=0.0, max=0.1, read_only=True),
     ParamSpec("realtime_priority", int, 0, "", "realtime: SCHED_FIFO priority of the node's threads "
@@ -431,7 +431,7 @@ class PlantSimulator(Node):
         last = [start]
         # Sleep until spin_time before t_k, then stay on the CPU: the last substep's commands
         # taken (those up to t_k - h), the period ended and the state measured, spin to t_k
-        # and publish. On these VMs the first 50 us after a wake-up run 3-6 x slower.
+        # and publish (see spinning.SPIN_TIME).
         spin = round(self.values["spin_time"] * 1e9)
         h = T / self.params.substeps
         k = 0

@@ -42,10 +42,14 @@ from rclpy.subscription import Subscription
 
 from hosm_ros.diagnostics import percentile
 
-__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "apply_realtime_priority", "format_percentiles",
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority", "format_percentiles",
            "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the node's executor serves the other entities
+# s: a loop with a deadline stops sleeping this long before it and spins. On these VMs the
+# first ~50 us after a wake-up run 3-6 x slower (a publish: 70 us instead of 12), and a
+# timed wait returns 50-100 us late.
+SPIN_TIME = 150e-6
 FOREVER = -1  # rcl_wait timeout: block until something is ready
 
 
