@@ -10,11 +10,14 @@
    the scalar loop's.
 2. **Storage**: the recorder's writer at the graph's traffic, CPU per message and the
    data a ``kill -9`` can lose, with its chunking and with rosbag2's default chunk.
-3. **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
+3. **Middleware**: in one process, a publish back to back and just after a 1 ms
+   sleep (a VM's wake-up penalty), a zero-timeout ``rcl_wait`` and an empty take:
+   why the nodes spin before an instant and drain with takes.
+   **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
    message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
    ``rclpy.spin``, what rclpy does out of the box) and tuned the way the loop's
-   nodes run (absolute deadlines, :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
+   nodes run (absolute deadlines and a spin to each, :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
    frozen GC, ``SCHED_FIFO``). No control law and no plant run: this is what
    rclpy on this machine can do.
 4. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
@@ -201,6 +204,54 @@ def _pong(tuned: bool) -> int:
     return 0
 
 
+def middleware_costs(calls: int = 2000) -> None:
+    """Print what a loop's middleware calls cost here, in one process (no peer), as ratios:
+    a publish back to back and just after a 1 ms sleep (the wake-up penalty of a VM), and
+    a zero-timeout ``rcl_wait`` on one subscription against an empty take."""
+    import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    from hosm_ros_msgs.msg import ActuatorState
+
+    from . import qos
+
+    def p50(f, pause: float) -> float:
+        t = []
+        for _ in range(calls):
+            start = time.perf_counter_ns()
+            f()
+            t.append(time.perf_counter_ns() - start)
+            if pause:
+                time.sleep(pause)
+        return float(np.median(t)) * 1e-3
+
+    rclpy.init()
+    try:
+        node = rclpy.create_node("hosm_bench_middleware")
+        pub = node.create_publisher(ActuatorState, "bench/alone", qos.STATE)
+        sub = node.create_subscription(ActuatorState, "bench/nobody", lambda _m: None, qos.STATE_LATEST)
+        msg = ActuatorState()
+        ws = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+
+        def wait0() -> None:
+            ws.clear_entities()
+            ws.add_subscription(sub.handle)
+            ws.wait(0)
+
+        def take() -> None:
+            with sub.handle:
+                sub.handle.take_message(sub.msg_type, sub.raw)
+
+        hot, cold = p50(lambda: pub.publish(msg), 0.0), p50(lambda: pub.publish(msg), PERIOD)
+        waited, taken = p50(wait0, 0.0), p50(take, 0.0)
+        print(f"middleware: publish (ActuatorState, no subscriber) p50 {hot:.1f} us back to back, {cold:.1f} us "
+              f"just after a 1 ms sleep ({cold / hot:.1f} x); rcl_wait with a zero timeout p50 {waited:.1f} us, "
+              f"an empty take {taken:.1f} us ({waited / taken:.0f} x)")
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
 def ping_pong(duration: float, tuned: bool = False) -> dict:
     """Run the ping side here and the pong in a subprocess; return the figures.
 
@@ -341,7 +392,7 @@ class MachineLoad:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
-    ap.add_argument("--skip-graph", action="store_true", help="the core, storage and ping-pong floor sections only")
+    ap.add_argument("--skip-graph", action="store_true", help="the core, storage, middleware and ping-pong floor sections only")
     ap.add_argument("--core-only", action="store_true", help="the core section only (no ROS)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tuned", action="store_true", help=argparse.SUPPRESS)
@@ -353,6 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     storage_cost()
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never off this machine
+    middleware_costs()
     for tuned, name in ((False, "bare rclpy (timer, rclpy.spin)"), (True, "tuned as the loop's nodes")):
         with MachineLoad() as load:
             floor = ping_pong(args.duration, tuned)

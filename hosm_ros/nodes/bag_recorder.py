@@ -35,9 +35,10 @@ Cost
     A wait of the rclpy executor costs ~0.1 ms of Python, so the recorder avoids one
     wait per message: after each wait the spin loop takes every message already
     queued on every subscription (up to :data:`DRAIN_MAX` each), then pauses
-    :data:`BATCH_PAUSE` (:func:`spin_batched`). Under ``use_sim_time`` there is no
-    pause (the log time is ``now()`` at the take), which costs ~0.1 ms per message
-    more.
+    :data:`BATCH_PAUSE` (:func:`spin_batched`). In the real-time graph (``make
+    bench``, 2 cores: 5 topics at 1 kHz and ``/diagnostics``) that is 19-20 % of one
+    core, with no message lost. Under ``use_sim_time`` there is no pause (the log time
+    is ``now()`` at the take), which costs ~0.1 ms per message more.
 
 QoS
     keep last ``queue_depth``; reliable if every publisher seen offers reliable,
