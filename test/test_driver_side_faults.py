@@ -43,7 +43,6 @@ DIAGNOSTICS_WITHIN = 5.0  # s: the 1 Hz report plus discovery of the new publish
 HELD_REAL_TIME = 0.9  # share of the periods closed below which tracking is not judged
 TRACKING_ERROR = 5e-3  # m, after recovery (test_graph.py's real-time bound)
 RECOVERY = 1.5  # s after the restarted controller's first law output: reaching phase and settling
-RECORDER_MATCH = 1.0  # s: the recorder's graph poll (0.5 s) and matching of a new publisher, loaded
 
 
 def _simulator_summary(log):
@@ -204,6 +203,7 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
             assert sim.proc.poll() is None and time.monotonic() < deadline, sim.log[offset:] + restarted.log
             time.sleep(0.05)
         dead = time.monotonic() - killed
+        resumed = int(re.search(r'commands resumed \(sample (\d+)\)', sim.log[offset:]).group(1))
         time.sleep(AFTER_RESUME)
         codes = {'plant_simulator': sim.stop()}
         time.sleep(0.3)  # the last messages reach the recorder
@@ -248,9 +248,10 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     after = [k for k in sorted(by_sample) if last < k <= first]
     safe_from = next(k for k in after if by_sample[k] == (0.0, 0.0))
     assert (safe_from - last) * T >= COMMAND_TIMEOUT, (last, safe_from)
-    # Until the restart: `first` is the first command the *recorder* got from the new
-    # controller, which it may match up to RECORDER_MATCH later than the simulator does.
-    held = [k for k in after if safe_from <= k <= first - round(RECORDER_MATCH / T)]
+    # Until the restart: the first command the simulator applied from the new controller
+    # (its log; the recorder may get the new controller's messages seconds later, as a
+    # participant that outlived a kill -9 did here: 1.7 s after the simulator).
+    held = [k for k in after if safe_from <= k <= resumed]
     assert held and all(by_sample[k] == (0.0, 0.0) for k in held), 'the safe state did not hold'
     # The restarted controller's law takes the valves back (its first answers are safe ones
     # until its reference subscription has matched).

@@ -21,15 +21,14 @@ from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.drivers.safety import APPLIED, RETRACTED, SAFE_COMMAND, CommandWatchdog, command_verdict
 from hosm_ros.drivers.timed_plant import TimedPlant
 
-T_NS = 1_000_000
-T0_NS = 1_700_000_000_000_000_000  # a system-clock instant on the T grid
+T0_NS = 1_700_000_000_000_000_000  # a system-clock instant on the 1 and 2 ms grids
 U_MAX = 10.0
 
 
 def sequential(params, timeout_ns, commands, periods):
     """The rule, boundary after boundary: states at t_1..t_periods, verdicts, trips."""
     S = params.substeps
-    h = T_NS / S
+    T_NS = round(params.sampling_period * 1e9)
     plant = Plant(replace(params, sampling_period=params.sampling_period / S, substeps=1))
     wd = CommandWatchdog(timeout_ns)
     u, in_force = SAFE_COMMAND, -1
@@ -37,7 +36,7 @@ def sequential(params, timeout_ns, commands, periods):
     states, verdicts, trips = [], [], []
     for k in range(periods):
         for j in range(S):
-            t_j = T0_NS + k * T_NS + j * h
+            t_j = T0_NS + k * T_NS + j * T_NS // S  # whole ns
             while inbox and inbox[0][0] <= t_j:
                 received, sample, u_p, u_n, published = inbox.pop(0)
                 verdict = command_verdict(sample, u_p, u_n, in_force=in_force, published=published,
@@ -61,10 +60,12 @@ def sequential(params, timeout_ns, commands, periods):
     return states, verdicts, trips
 
 
-def timed(params, timeout_ns, commands, periods, late_drains):
+def timed(params, timeout_ns, commands, periods, late_drains, spins=None):
     """The node's use of TimedPlant: each command passed as it is taken, end_period at
-    each t_k, integrate after publishing. At the periods in ``late_drains`` the node
+    t_k less the spin (``spins[k]`` ns, default 0; what arrives in the spin after the
+    last boundary is passed after it), integrate after publishing. At the periods in ``late_drains`` the node
     woke late: commands that arrived up to 2.5 periods after t_k are passed first."""
+    T_NS = round(params.sampling_period * 1e9)
     verdicts, trips = [], []
     wd = CommandWatchdog(timeout_ns)
     tp = TimedPlant(params, T0_NS, wd, U_MAX, on_trip=lambda s: trips.append((tp.period, None, s)),
@@ -82,7 +83,10 @@ def timed(params, timeout_ns, commands, periods, late_drains):
     end_steps = []
     for k in range(periods):
         t_end = T0_NS + (k + 1) * T_NS
-        taken_until = t_end + (5 * T_NS // 2 if k in late_drains else 0)
+        if k in late_drains:
+            taken_until = t_end + 5 * T_NS // 2
+        else:  # the node spins taking commands until past the last boundary, t_end - h at most
+            taken_until = max(t_end - (spins[k] if spins else 0), t_end - T_NS // params.substeps)
         while pending and pending[0][0] <= taken_until:
             tp.receive(*pending.pop(0))
         before = steps[0]
@@ -92,11 +96,10 @@ def timed(params, timeout_ns, commands, periods, late_drains):
     return states, verdicts, [(k, s) for k, _, s in trips], end_steps
 
 
-def command_stream(rng, periods, S, *, on_boundary):
+def command_stream(rng, periods, S, T_NS, *, on_boundary):
     """(received_ns, sample, u_p, u_n, published) in arrival order: most samples answered
     0.1-1.6 periods after their instant, some not at all, some twice, some retracted, and
-    silences of 3-9 periods (the watchdog's 5 ms trips in the longer ones)."""
-    h = T_NS // S
+    silences of 3-9 periods (the watchdog's trips in the longer ones)."""
     out = []
     k = 0
     while k < periods:
@@ -109,7 +112,8 @@ def command_stream(rng, periods, S, *, on_boundary):
             k += 1  # missing
             continue
         if on_boundary and rng.random() < 0.3:
-            received = t_k + rng.randint(1, 2 * S - 1) * h  # exactly on a boundary
+            j = rng.randint(1, 2 * S - 1)  # exactly on a boundary, or 1 ns either side of it
+            received = t_k + j // S * T_NS + j % S * T_NS // S + rng.choice((-1, 0, 0, 1))
         else:
             received = t_k + rng.randint(T_NS // 10, 16 * T_NS // 10)
         u = (rng.uniform(-U_MAX, U_MAX), rng.uniform(-U_MAX, U_MAX))
@@ -125,18 +129,21 @@ def command_stream(rng, periods, S, *, on_boundary):
     return out
 
 
-@pytest.mark.parametrize("seed, substeps, timeout_ms, on_boundary", [
-    (1, 5, 5.0, False), (2, 5, 5.0, True), (3, 3, 2.5, True), (4, 8, 1.5, False)])
-def test_timed_plant_equals_the_sequential_rule(seed, substeps, timeout_ms, on_boundary):
+@pytest.mark.parametrize("seed, period_ms, substeps, timeout_ms, on_boundary", [
+    (1, 1.0, 5, 5.0, False), (2, 1.0, 5, 5.0, True), (3, 1.0, 3, 2.5, True), (4, 1.0, 8, 1.5, False),
+    (5, 2.0, 7, 9.0, True)])  # 2 ms / 7: boundaries that are not whole ns
+def test_timed_plant_equals_the_sequential_rule(seed, period_ms, substeps, timeout_ms, on_boundary):
     rng = random.Random(seed)
     periods = 400
-    params = replace(PlantParams(), substeps=substeps, noise=False)
+    params = replace(PlantParams(), sampling_period=period_ms * 1e-3, substeps=substeps, noise=False)
+    T_NS = round(period_ms * 1e6)
     # the last commands arrive before the end (a late drain would take those after it early)
-    commands = command_stream(rng, periods - 3, substeps, on_boundary=on_boundary)
+    commands = command_stream(rng, periods - 3, substeps, T_NS, on_boundary=on_boundary)
     late = set(rng.sample(range(periods), 40))
+    spins = [rng.choice((0, 150_000, rng.randint(0, T_NS // 2))) for _ in range(periods)]
     timeout_ns = round(timeout_ms * 1e6)
     ref_states, ref_verdicts, ref_trips = sequential(params, timeout_ns, commands, periods)
-    states, verdicts, trips, _ = timed(params, timeout_ns, commands, periods, late)
+    states, verdicts, trips, _ = timed(params, timeout_ns, commands, periods, late, spins)
     assert len(ref_trips) >= 3, "the stream must trip the watchdog"
     assert {v[0] for v in ref_verdicts} >= {APPLIED, RETRACTED, "ignored"}
     assert verdicts == ref_verdicts
@@ -151,6 +158,7 @@ def test_state_is_ready_at_the_sample_instant():
     end_period has nothing left to integrate, even for a command that lands in the
     period's last substep (that substep was redone when it arrived)."""
     params = replace(PlantParams(), noise=False)
+    T_NS = round(params.sampling_period * 1e9)
     h = T_NS // params.substeps
     commands = [(T0_NS + k * T_NS + T_NS // 2, k, 1.0, -1.0, k) for k in range(50)]
     commands.append((T0_NS + 50 * T_NS + T_NS - h - h // 2, 50, 2.0, -2.0, 50))

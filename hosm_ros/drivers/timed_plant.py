@@ -3,8 +3,9 @@
 
 ``plant_simulator`` in real time divides each period T into ``substeps`` RK4
 steps of h = T / substeps. Substep j of period k starts at the *boundary*
-s = t_k + j h and holds one input: the newest command applied among those that
-arrived at or before s, or the safe command once the watchdog has tripped
+s = t_k + j h (in whole ns, rounded down) and holds one input: the newest
+command applied among those that arrived at or before s, or the safe command
+once the watchdog has tripped
 (:class:`~hosm_ros.drivers.safety.CommandWatchdog`, checked at every boundary
 after the commands that arrived by then; the rules of a hardware driver).
 
@@ -69,7 +70,6 @@ class TimedPlant:
         # One RK4 step per Plant.step: the same arithmetic as Plant.step with h = T / substeps.
         self.plant = Plant(replace(params, sampling_period=params.sampling_period / self.substeps, substeps=1))
         self.period_ns = round(params.sampling_period * 1e9)
-        self.h_ns = self.period_ns / self.substeps
         self.t0_ns = t0_ns
         self.watchdog = watchdog
         self.u_max = u_max
@@ -84,12 +84,14 @@ class TimedPlant:
         self._states = [self.plant.snapshot()]  # plant at boundaries 0..len-1 (integrated with _used)
         self._used: list[tuple[float, float]] = []  # inputs the integrated substeps had
 
-    def boundary_ns(self, j: int) -> float:
-        """ns, instant of boundary ``j`` of the current period (j = substeps: its end)."""
-        return self.t0_ns + self.period * self.period_ns + j * self.h_ns
+    def boundary_ns(self, j: int) -> int:
+        """ns, instant of boundary ``j`` of the current period (j = substeps: its end, the
+        next period's boundary 0), t_k + floor(j T / substeps): integers, so that the two
+        names of an instant are one number (floats of 1.8e18 ns are 256 ns apart)."""
+        return self.t0_ns + self.period * self.period_ns + j * self.period_ns // self.substeps
 
     # -- events ----------------------------------------------------------------------
-    def _commit_before(self, t_ns: float, inclusive: bool) -> None:
+    def _commit_before(self, t_ns: int, inclusive: bool) -> None:
         """Fix the inputs of the boundaries before ``t_ns`` (or at it, ``inclusive``):
         every command that arrived by then has been taken; the watchdog checks each."""
         wd = self.watchdog

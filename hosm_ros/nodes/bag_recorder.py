@@ -591,6 +591,8 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
         if pause > 0.0:
             node.drain()
             time.sleep(pause)
+    if context.ok():
+        node.drain()  # what queued during the last pause
 
 
 def main(args=None):

@@ -433,7 +433,7 @@ class PlantSimulator(Node):
         # taken (those up to t_k - h), the period ended and the state measured, spin to t_k
         # and publish (see spinning.SPIN_TIME).
         spin = round(self.values["spin_time"] * 1e9)
-        h = T / self.params.substeps
+        h = T // self.params.substeps  # as TimedPlant's boundaries
         k = 0
         while True:
             t_k = t0 + k * T
@@ -444,6 +444,9 @@ class PlantSimulator(Node):
             self._hot.take()  # what arrived since the wait (which may have timed out late)
             plant = timed.end_period() if k > 0 else timed.plant
             if self.samples is not None and k >= self.samples:
+                while (left := t_k - time.time_ns()) > 0:
+                    self._wait(left, serve=False)  # the last answers, as they come up to t_k
+                self._hot.take()
                 break
             if time.time_ns() - t_k > MAX_LAG_PERIODS * T and k + 1 != self.samples:
                 # Overrun: drop this sample rather than publish a burst of stale ones

@@ -117,9 +117,11 @@ class ReferenceNode(Node):
         if ahead > limit:
             raise ParameterError("lookahead", f"{v['lookahead']:g} s is {ahead} samples at sampling_period = "
                                               f"{self.period:g} s; at most {limit} fit the /reference queue")
-        if not self.lockstep and v["lookahead"] < 2 * PUBLISH_PERIOD:
-            raise ParameterError("lookahead", f"must be >= {2 * PUBLISH_PERIOD:g} s in real time (the samples "
-                                              f"go out every {PUBLISH_PERIOD:g} s), got {v['lookahead']:g} s")
+        least = LATE_AHEAD + 2 * PUBLISH_PERIOD  # between bursts on time, never a "publishing late"
+        if not self.lockstep and v["lookahead"] < least:
+            raise ParameterError("lookahead", f"must be >= {least:g} s in real time (the samples go out every "
+                                              f"{PUBLISH_PERIOD:g} s, and one less than {LATE_AHEAD:g} s ahead "
+                                              f"is a warning), got {v['lookahead']:g} s")
         self._delay_samples = round(v["start_delay"] / self.period)
         self.delay: int | None = self._delay_samples  # sample at which the task starts
 
