@@ -27,7 +27,12 @@ time at the recorder, the header stamp = the state's sampling instant):
       duplicates, commands missing (states not answered), commands without a state;
     * controller compute time (``ControllerStatus.compute_time``);
     * what the recorder counted itself (``hosm_ros_recording`` metadata: samples
-      missed, messages lost by the middleware), when it closed the file.
+      missed, messages lost by the middleware), when it closed the file;
+    * the driver side's own count, from its last ``/diagnostics`` report in the bag
+      (``plant_simulator`` sends one more at the end of its run): commands answered
+      in period, late, watchdog trips, by the arrival the valves saw. The recorder is
+      a third process at normal priority, so its receive times can be earlier or
+      later than the driver's; the driver's count is the one that matters.
 
 A file without summary (recorder killed) is analysed from its closed chunks with a
 warning; ``hosm-bag recover`` rewrites it whole. A rosbag2 bag directory
@@ -147,6 +152,12 @@ class LoopHealth:
     # Mean CPU use of each node (% of one core) over its /diagnostics reports recorded
     # while states flowed (the reports' cpu_percent; empty if none were recorded).
     cpu_percent: dict[str, float]
+    # The driver side's own count (plant_simulator or hardware_driver), from its last
+    # /diagnostics report in the bag: the arrival its valves saw, not the recorder's
+    # (None without such a report). Answered in period = (applied - late) / published.
+    driver_answered_in_period: float | None
+    driver_late: int | None
+    driver_watchdog_trips: int | None
     clock: str  # "system" or "simulated": the clock of the state stamps
     latency_basis: str  # what latency measures (see the module docstring)
 
@@ -453,6 +464,34 @@ def _cpu_percent(scan, raw: dict[str, _Raw]) -> dict[str, float]:
     return {name: float(np.mean(v)) for name, v in sorted(shares.items())}
 
 
+# Keys of the driver side's /diagnostics totals (hosm_ros.diagnostics.count_values); the
+# simulator counts "published" samples, hardware_driver board "samples".
+_DRIVER_SENT = ("published_total", "samples_total")
+
+
+def _driver_counts(scan, raw: dict[str, _Raw]) -> tuple[float | None, int | None, int | None]:
+    """(answered in period, late, watchdog trips) from the driver side's last report."""
+    diag = raw.get(DIAGNOSTICS_TOPIC)
+    if diag is None:
+        return None, None, None
+    last = None
+    for log_ns, msg in zip(diag.data_log_ns, _decode_all(scan, diag, DIAGNOSTICS_TOPIC)):
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            sent = next((values[k] for k in _DRIVER_SENT if k in values), None)
+            if sent is not None and "applied_total" in values and (last is None or log_ns >= last[0]):
+                last = (log_ns, sent, values)
+    if last is None:
+        return None, None, None
+    try:
+        _, sent, v = last
+        sent, applied, late = int(sent), int(v["applied_total"]), int(v["late_total"])
+        trips = int(v["watchdog_trips_total"])
+    except (KeyError, ValueError):
+        return None, None, None
+    return ((applied - late) / sent if sent else None), late, trips
+
+
 def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any], scan) -> LoopHealth:
     state = raw.get(STATE_TOPIC, _Raw())
     command = raw.get(COMMAND_TOPIC, _Raw())
@@ -486,6 +525,7 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
     p50, p99, pmax = _percentiles(latency)
     c50, c99, cmax = _percentiles(compute)
     clock = "system" if system_stamps else "simulated"
+    d_in_period, d_late, d_trips = _driver_counts(scan, raw)
     return LoopHealth(
         period_s=None if period_ns is None else period_ns / _NS,
         states=int(s_samples.size), commands=int(c_samples.size), answered_in_period=in_period,
@@ -494,8 +534,9 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
         commands_missing=int(s_samples.size - np.count_nonzero(answered)), commands_late=late,
         commands_without_state=orphans,
         compute_time_p50_s=c50, compute_time_p99_s=c99, compute_time_max_s=cmax,
-        recorder_missed=missed, recorder_lost=lost, cpu_percent=_cpu_percent(scan, raw), clock=clock,
-        latency_basis=basis)
+        recorder_missed=missed, recorder_lost=lost, cpu_percent=_cpu_percent(scan, raw),
+        driver_answered_in_period=d_in_period, driver_late=d_late, driver_watchdog_trips=d_trips,
+        clock=clock, latency_basis=basis)
 
 
 def _decode_all(scan: McapScan, r: _Raw | None, topic: str) -> list:

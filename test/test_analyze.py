@@ -154,6 +154,7 @@ def test_loop_health_of_a_lockstep_bag(runs, analysed):
             loop.commands_without_state) == (0, 0, 0, 0)
     assert loop.compute_time_max_s == pytest.approx(50e-6)
     assert loop.clock == 'simulated' and loop.recorder_lost is None
+    assert loop.driver_answered_in_period is None  # simulate()'s bag has no /diagnostics
 
 
 # --- several bags: table, figures, CSV -----------------------------------------------------
@@ -277,6 +278,13 @@ def holes_bag(path):
                                                               KeyValue(key='cpu_percent', value=repr(share * i))])
                 for i, node in ((1, 'controller'), (2, 'plant_simulator'))])
             bag.add('/diagnostics', t0 + ms * 1_000_000, serialize_message(report), t0 + ms * 1_000_000)
+        # The simulator's own totals: an early report, then the last one (at the end).
+        for ms, published, applied, late, trips in ((50, 40, 38, 1, 0), (160, 97, 95, 5, 2)):
+            totals = {'published_total': published, 'applied_total': applied, 'late_total': late,
+                      'watchdog_trips_total': trips}
+            report = DiagnosticArray(status=[DiagnosticStatus(
+                name='plant_simulator: loop', values=[KeyValue(key=k, value=str(v)) for k, v in totals.items()])])
+            bag.add('/diagnostics', t0 + ms * 1_000_000, serialize_message(report), t0 + ms * 1_000_000)
         bag.add_metadata('hosm_ros_recording', recording)
     return path
 
@@ -295,6 +303,9 @@ def test_loop_health_counts_gaps_misses_and_latency(tmp_path):
     assert loop.compute_time_max_s == pytest.approx(99e-6)
     assert (loop.recorder_missed, loop.recorder_lost) == (3, 2)
     assert loop.cpu_percent == {'controller': 45.0, 'plant_simulator': 90.0}  # the reports during the states
+    # the driver side's count: its last report, not the recorder's view of the commands
+    assert loop.driver_answered_in_period == pytest.approx((95 - 5) / 97)
+    assert (loop.driver_late, loop.driver_watchdog_trips) == (5, 2)
     assert loop.clock == 'system' and loop.period_s == pytest.approx(1e-3)
     assert a.metrics.samples == 95  # states without a command are not samples of the loop
     assert a.recording['stop'] == 'SIGINT'

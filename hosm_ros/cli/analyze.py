@@ -146,6 +146,11 @@ LOOP_ROWS = (
     ("recorder_missed", "recorder: gaps (any)", 1.0, ""),
     # What the middleware reported the recorder's own subscriptions lost.
     ("recorder_lost", "recorder: lost (QoS)", 1.0, ""),
+    # The driver side's own count (its last /diagnostics report): when the valves got each
+    # command, where the rows above have when the recorder did.
+    ("driver_answered_in_period", "driver: in period", 100.0, "%"),
+    ("driver_late", "driver: commands late", 1.0, ""),
+    ("driver_watchdog_trips", "driver: watchdog trips", 1.0, ""),
     ("clock", "clock of the stamps", 1.0, ""),
 )
 # Settings shown first, in this order, when a bag has them.

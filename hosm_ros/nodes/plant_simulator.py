@@ -359,6 +359,7 @@ class PlantSimulator(Node):
         else:
             self._run_realtime(executor)
         self._wall_end = time.monotonic()
+        self.diagnostics.publish()  # the run's totals, for a recorder still listening
         for pub in (self.state_pub, self.truth_pub):
             pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
 
