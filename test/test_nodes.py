@@ -424,15 +424,15 @@ def test_reference_waits_for_its_subscribers_in_real_time(graph):
         try:
             capture = node.reference_pub = _CountingCapture()
             capture.subscriptions = 1
-            node._on_publish_timer()
+            node._publish_due()
             assert capture.messages == [] and node._start_ns is None
             before = time.time_ns()
             if trigger == "subscribers":
                 capture.subscriptions = 2
-                node._on_publish_timer()
+                node._publish_due()
             else:
                 node._on_first_state(_state(0, before))
-                node._on_publish_timer()
+                node._publish_due()
             first = capture.messages[0]
             assert first.sample == 0
             assert first.header.stamp.sec * 1_000_000_000 + first.header.stamp.nanosec >= before - 1_000_000

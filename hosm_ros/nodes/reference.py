@@ -25,8 +25,9 @@ Timing
         start = the node's start (with ``wait_for_subscribers``: the moment that many
         subscriptions are there, or the first state, whichever comes first), rounded
         down to the T grid of the system clock
-        (the simulator uses the same grid, so stamps match exactly); a wall timer
-        publishes up to now + lookahead every ``PUBLISH_PERIOD``: the initial
+        (the simulator uses the same grid, so stamps match exactly); the samples up
+        to now + lookahead go out every ``PUBLISH_PERIOD``, half a period off the
+        grid (when the controller is between two states): the initial
         rest until the first ``/actuator/state`` sample arrives (the loop runs; the
         subscription is then dropped), then the task from ``start_delay`` after
         the later of this node's start and the plant's sample 0 (the first
@@ -59,13 +60,13 @@ from hosm_ros.nodes.spinning import HotSubscriptions, run_node
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "reference"
-# s, real time: wall timer publishing the look-ahead, in bursts of 5 at 1 kHz. The
+# s, real time: the loop publishes the look-ahead this often, in bursts of 5 at 1 kHz. The
 # controller takes a burst in one go (~15 us a sample); bursts of 20 (20 ms) held the
 # answer to a state arriving meanwhile by ~0.3 ms, every 20 ms.
 PUBLISH_PERIOD = 0.005
 LOOKAHEAD_SHARE = 0.75  # the look-ahead may use this share of the /reference queue
 # s: real time, the newest sample published less than this ahead of now is a WARN (the
-# timer is late by that much; the controller needs the sample before its state)
+# loop is late by that much; the controller needs the sample before its state)
 LATE_AHEAD = 0.01
 
 _D = TrajectoryParams()
@@ -150,7 +151,6 @@ class ReferenceNode(Node):
             self._wait_for = v["wait_for_subscribers"]
             if not self._wait_for:
                 self._start_now()
-            self._timer = self.create_timer(PUBLISH_PERIOD, self._on_publish_timer)
             # Only until the first sample (then destroyed): when the loop really runs.
             self._state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_first_state,
                                                        qos.STATE_LATEST)
@@ -207,7 +207,7 @@ class ReferenceNode(Node):
                                f"{self.delay}, {(self.delay - k_zero) * self.period:.3f} s after the later of "
                                f"this node's start and the plant's sample 0{late}")
 
-    def _on_publish_timer(self) -> None:
+    def _publish_due(self) -> None:
         if self._start_ns is None:
             # Until every subscription is there, publish nothing: a subscription matched
             # later would get only the last qos.REFERENCE.depth samples and count the
@@ -242,13 +242,31 @@ class ReferenceNode(Node):
     def run(self, executor) -> None:
         """Until shutdown. Lock-step: the state subscription and the TimeSource's
         ``/clock`` (1 message per sample each) waited on alone, see
-        :mod:`hosm_ros.nodes.spinning`; real time: the executor (timers)."""
+        :mod:`hosm_ros.nodes.spinning`. Real time: :meth:`_run_realtime`."""
         if not self.lockstep:
-            executor.spin()
+            self._run_realtime(executor)
             return
         clock = [s for s in self.subscriptions if s.topic_name == "/clock"]
         self._hot = HotSubscriptions(self, [self._state_sub] + clock, executor)
         self._hot.spin()
+
+    def _run_realtime(self, executor) -> None:
+        """Publish every ``PUBLISH_PERIOD``, half a sampling period off the T grid (the
+        controller has answered its state by then and waits for the next), waiting
+        meanwhile on the state subscription alone until the first state (then on
+        nothing but SIGINT); the executor serves the rest (diagnostics, parameters).
+        An executor timer costs ~0.45 ms of Python a turn: 9 % of a core at 200 Hz."""
+        T, P = self.period_ns, round(PUBLISH_PERIOD * 1e9)
+        phase = T // 2
+        self._hot = HotSubscriptions(self, [self._state_sub], executor)
+        while True:
+            due = (time.time_ns() - phase) // P * P + P + phase
+            while (left := due - time.time_ns()) > 0:
+                self._hot.spin_once(left)
+                if self._state_sub is None and self._hot.subscriptions:  # the first state came
+                    self._hot.destroy()
+                    self._hot = HotSubscriptions(self, [], executor)
+            self._publish_due()
 
     def destroy_node(self):
         if self._hot is not None:

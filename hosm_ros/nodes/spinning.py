@@ -75,6 +75,11 @@ class HotSubscriptions:
         self._with_info = [s._callback_type == Subscription.CallbackType.WithMessageInfo for s in self._subs]
         self._serviced = time.monotonic()
 
+    @property
+    def subscriptions(self) -> list:
+        """The subscriptions waited on (none: a wait that only SIGINT or the timeout ends)."""
+        return self._subs
+
     def spin_once(self, timeout_ns: int = FOREVER, serve: bool = True) -> int:
         """Wait at most ``timeout_ns`` (-1: no limit); run the callbacks; return how many ran;
         then, with ``serve``, :meth:`serve`.
