@@ -11,8 +11,9 @@
 2. **Storage**: the recorder's writer at the graph's traffic, CPU per message and the
    data a ``kill -9`` can lose, with its chunking and with rosbag2's default chunk.
 3. **Middleware**: in one process, a publish back to back and just after a 1 ms
-   sleep (a VM's wake-up penalty), a zero-timeout ``rcl_wait`` and an empty take:
-   why the nodes spin before an instant and drain with takes.
+   sleep (a VM's wake-up penalty), a zero-timeout ``rcl_wait`` and an empty take, a
+   turn of the rclpy executor over a node's other entities: why the nodes spin
+   before an instant, drain with takes and keep the executor for the slow work.
    **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
    message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
@@ -209,6 +210,7 @@ def middleware_costs(calls: int = 2000) -> None:
     a publish back to back and just after a 1 ms sleep (the wake-up penalty of a VM), and
     a zero-timeout ``rcl_wait`` on one subscription against an empty take."""
     import rclpy
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
     from hosm_ros_msgs.msg import ActuatorState
@@ -248,6 +250,19 @@ def middleware_costs(calls: int = 2000) -> None:
               f"just after a 1 ms sleep ({cold / hot:.1f} x); rcl_wait with a zero timeout p50 {waited:.1f} us, "
               f"an empty take {taken:.1f} us ({waited / taken:.0f} x)")
         node.destroy_node()
+        # A turn of the executor over a loop node's other entities (parameter and lifecycle
+        # services, timers), as HotSubscriptions.serve gives it 10 times a second.
+        from .nodes.controller import NODE_NAME, Controller
+
+        rclpy.logging.set_logger_level(NODE_NAME, rclpy.logging.LoggingSeverity.WARN)  # its start-up lines
+        controller = Controller()
+        executor = SingleThreadedExecutor()
+        executor.add_node(controller)
+        turn = p50(lambda: executor.spin_once(timeout_sec=0.0), 2 * PERIOD)
+        print(f"middleware: a turn of the rclpy executor over the controller node's entities p50 {turn:.0f} us "
+              f"({turn / taken:.0f} x an empty take)")
+        executor.remove_node(controller)
+        controller.destroy_node()
     finally:
         rclpy.try_shutdown()
 
