@@ -10,13 +10,14 @@ rclpy's 3 ms caller lookup; :func:`set_realtime_priority` puts the process on
 
 An rclpy executor rebuilds its wait set from every entity of every node on each
 ``spin_once`` (six parameter services, the type description service, timers,
-guard conditions ...): about 150 us of CPU per call on these machines, i.e. per
-message, when the loop's own work is 100-200 us. :class:`HotSubscriptions`
-keeps a wait set holding only the given subscriptions and the SIGINT guard
-condition (about 40 us per wait), takes every message they hold and calls each
-subscription's own callback; every :data:`SERVICE_PERIOD` it also lets the
-node's executor serve the other entities (parameter services, timers), so
-``ros2 param`` still works. Callbacks are those given to ``create_subscription``:
+guard conditions ...): 0.45-0.7 ms of Python per call on these machines
+(``make bench``), i.e. per message, when the loop's own work is 100-200 us.
+:class:`HotSubscriptions` keeps a wait set holding only the given subscriptions
+and the SIGINT guard condition (about 60 us per wait), takes every message they
+hold and calls each subscription's own callback; every :data:`SERVICE_PERIOD`
+it looks whether a timer of the node is due or a service has a request, and only
+then (or every :data:`FULL_TURN_PERIOD`) gives the node's executor a turn, so
+``ros2 param`` and the diagnostics timer still work. Callbacks are those given to ``create_subscription``:
 the node stays an ordinary rclpy node, and the executor alone would run it the
 same way, only slower.
 
@@ -45,7 +46,8 @@ from hosm_ros.diagnostics import percentile
 __all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority", "format_percentiles",
            "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp"]
 
-SERVICE_PERIOD = 0.1  # s, wall: how often the node's executor serves the other entities
+SERVICE_PERIOD = 0.1  # s, wall: how often the other entities are looked at (HotSubscriptions.serve)
+FULL_TURN_PERIOD = 1.0  # s, wall: an executor turn at least this often, whatever is ready
 # s: a loop with a deadline stops sleeping this long before it and spins. On these VMs the
 # first ~50 us after a wake-up run 3-6 x slower (a publish: 70 us instead of 12), and a
 # timed wait returns 50-100 us late.
@@ -73,7 +75,9 @@ class HotSubscriptions:
         self._wait_set = _rclpy.WaitSet(len(self._subs), 1, 0, 0, 0, 0, node.context.handle)
         self._sigint = SignalHandlerGuardCondition(context=node.context)
         self._with_info = [s._callback_type == Subscription.CallbackType.WithMessageInfo for s in self._subs]
-        self._serviced = time.monotonic()
+        self._node = node
+        self._serviced = self._full_turn = time.monotonic()
+        self._peek: tuple[int, object] | None = None  # (services, wait set) of peek_due
 
     @property
     def subscriptions(self) -> list:
@@ -104,13 +108,41 @@ class HotSubscriptions:
         return count
 
     def serve(self) -> None:
-        """Let the node's executor serve the other entities once, if :data:`SERVICE_PERIOD`
-        has passed since it last did (a few hundred us: a loop with a deadline calls this
-        where it has time, and :meth:`spin_once` with ``serve`` false)."""
+        """Every :data:`SERVICE_PERIOD`, let the node's executor serve the other entities
+        once if a timer of the node is due or one of its services has a request
+        (:meth:`peek_due`), and at least every :data:`FULL_TURN_PERIOD` whatever is
+        ready (guard conditions, waitables). A turn of the executor costs 0.45-0.7 ms
+        of Python here (``make bench``), the peek ~0.1 ms; a loop with a deadline calls
+        this where it has time, and :meth:`spin_once` with ``serve`` false."""
         now = time.monotonic()
-        if now - self._serviced >= SERVICE_PERIOD:
-            self._serviced = now
+        if now - self._serviced < SERVICE_PERIOD:
+            return
+        self._serviced = now
+        full = now - self._full_turn >= FULL_TURN_PERIOD
+        if full or self.peek_due():
+            if full:
+                self._full_turn = now
             self._executor.spin_once(timeout_sec=0.0)
+
+    def peek_due(self) -> bool:
+        """Whether a timer of the node is due or a service of it holds a request: the
+        work an executor turn would find, looked at without the executor."""
+        node = self._node
+        for timer in node.timers:
+            left = timer.time_until_next_call()
+            if left is not None and left <= 0:
+                return True
+        services = list(node.services)
+        if not services:
+            return False
+        if self._peek is None or self._peek[0] != len(services):
+            self._peek = (len(services), _rclpy.WaitSet(0, 0, 0, 0, len(services), 0, self._context.handle))
+        ws = self._peek[1]
+        ws.clear_entities()
+        for service in services:
+            ws.add_service(service.handle)
+        ws.wait(0)
+        return bool(ws.get_ready_entities("service"))
 
     def take(self) -> int:
         """Run the callbacks of the messages already queued, without waiting; return how many.
