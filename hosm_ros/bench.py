@@ -12,8 +12,9 @@
    data a ``kill -9`` can lose, with its chunking and with rosbag2's default chunk.
 3. **Middleware**: in one process, a publish back to back and just after a 1 ms
    sleep (a VM's wake-up penalty), a zero-timeout ``rcl_wait`` and an empty take, a
-   turn of the rclpy executor over a node's other entities: why the nodes spin
-   before an instant, drain with takes and keep the executor for the slow work.
+   turn of the rclpy executor over a node's other entities and the peek that spares
+   most turns: why the nodes spin before an instant, drain with takes and turn the
+   executor only when it has work.
    **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
    message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
@@ -253,14 +254,18 @@ def middleware_costs(calls: int = 2000) -> None:
         # A turn of the executor over a loop node's other entities (parameter and lifecycle
         # services, timers), as HotSubscriptions.serve gives it 10 times a second.
         from .nodes.controller import NODE_NAME, Controller
+        from .nodes.spinning import HotSubscriptions
 
         rclpy.logging.set_logger_level(NODE_NAME, rclpy.logging.LoggingSeverity.WARN)  # its start-up lines
         controller = Controller()
         executor = SingleThreadedExecutor()
         executor.add_node(controller)
         turn = p50(lambda: executor.spin_once(timeout_sec=0.0), 2 * PERIOD)
+        hot = HotSubscriptions(controller, [], executor)
+        peek = p50(hot.peek_due, 2 * PERIOD)
+        hot.destroy()
         print(f"middleware: a turn of the rclpy executor over the controller node's entities p50 {turn:.0f} us "
-              f"({turn / taken:.0f} x an empty take)")
+              f"({turn / taken:.0f} x an empty take); HotSubscriptions.peek_due over them {peek:.0f} us")
         executor.remove_node(controller)
         controller.destroy_node()
     finally:
