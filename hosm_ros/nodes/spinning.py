@@ -47,7 +47,7 @@ __all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "app
            "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the other entities are looked at (HotSubscriptions.serve)
-FULL_TURN_PERIOD = 1.0  # s, wall: an executor turn at least this often, whatever is ready
+FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whatever is ready
 # s: a loop with a deadline stops sleeping this long before it and spins. On these VMs the
 # first ~50 us after a wake-up run 3-6 x slower (a publish: 70 us instead of 12), and a
 # timed wait returns 50-100 us late.
@@ -111,17 +111,16 @@ class HotSubscriptions:
         """Every :data:`SERVICE_PERIOD`, let the node's executor serve the other entities
         once if a timer of the node is due or one of its services has a request
         (:meth:`peek_due`), and at least every :data:`FULL_TURN_PERIOD` whatever is
-        ready (guard conditions, waitables). A turn of the executor costs 0.45-0.7 ms
+        ready (guard conditions, waitables: served by any turn, so usually by the
+        diagnostics timer's, once a second). A turn of the executor costs 0.45-0.7 ms
         of Python here (``make bench``), the peek ~0.1 ms; a loop with a deadline calls
         this where it has time, and :meth:`spin_once` with ``serve`` false."""
         now = time.monotonic()
         if now - self._serviced < SERVICE_PERIOD:
             return
         self._serviced = now
-        full = now - self._full_turn >= FULL_TURN_PERIOD
-        if full or self.peek_due():
-            if full:
-                self._full_turn = now
+        if now - self._full_turn >= FULL_TURN_PERIOD or self.peek_due():
+            self._full_turn = now  # any turn: the diagnostics timer's, once a second, is the usual one
             self._executor.spin_once(timeout_sec=0.0)
 
     def peek_due(self) -> bool:
