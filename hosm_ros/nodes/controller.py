@@ -492,7 +492,7 @@ class Controller(LifecycleNode):
 
     def _wait_ns(self) -> int:
         """How long the loop may wait for messages: until the watchdog's deadline, at
-        most :data:`SERVICE_PERIOD` (the executor's turn)."""
+        most :data:`SERVICE_PERIOD` (the look at the executor's work)."""
         if not self._armed():
             return SERVICE_PERIOD_NS
         left = self._arrival + self.bounds.state_timeout - time.monotonic()

@@ -68,7 +68,7 @@ Threads
     The sample loop runs in its own thread (blocking reads of the board, then
     publish); the main thread waits on the command subscription alone
     (:class:`hosm_ros.nodes.spinning.HotSubscriptions`, the executor serving the
-    parameter and lifecycle services and the diagnostics timer every 0.1 s) and
+    parameter and lifecycle services and the diagnostics timer, looked at every 0.1 s) and
     runs the command callback and the transitions. Writes to the board and the
     watchdog's state share one lock. Warnings from either loop go
     through :class:`~hosm_ros.nodes.spinning.LoopLogger` (once a second per kind).
