@@ -106,7 +106,7 @@ from hosm_ros.bag.schema import has_header_and_sample
 from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import note_signals
+from hosm_ros.nodes.spinning import note_signals, try_shutdown
 from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
@@ -599,7 +599,7 @@ def main(args=None):
             summary = node.summary()
             node.destroy_node()
             logger.info(summary + (f" (stopped by {_received[0]})" if _received else ""))
-        rclpy.try_shutdown()
+        try_shutdown()
     return status
 
 

@@ -44,7 +44,8 @@ from rclpy.subscription import Subscription
 from hosm_ros.diagnostics import percentile
 
 __all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority", "format_percentiles",
-           "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp"]
+           "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp",
+           "try_shutdown"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the other entities are looked at (HotSubscriptions.serve)
 FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whatever is ready
@@ -338,5 +339,17 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
             node.destroy_node()
             if summary:
                 logger.info(summary)
-        rclpy.try_shutdown()
+        try_shutdown()
     return status
+
+
+def try_shutdown() -> None:
+    """``rclpy.try_shutdown()``, when rclpy's signal handler may shut the context down at
+    the same moment: it checks that the context is up, then shuts it down, and the
+    handler's thread can come in between (rcl then says "rcl_shutdown already called";
+    seen when a node had nothing left to do after SIGINT)."""
+    try:
+        rclpy.try_shutdown()
+    except _rclpy.RCLError:
+        if rclpy.ok():
+            raise
