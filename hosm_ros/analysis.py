@@ -444,15 +444,21 @@ def _first_per_sample(r: _Raw) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     return unique, stamp_ns[pick], log_ns[pick], publish_ns[pick], int(samples.size - unique.size)
 
 
-def _cpu_percent(scan, raw: dict[str, _Raw]) -> dict[str, float]:
+def _diagnostics(scan, raw: dict[str, _Raw]) -> list[tuple[int, Any]]:
+    """The /diagnostics arrays of the bag, decoded once: (receive time ns, message)."""
+    diag = raw.get(DIAGNOSTICS_TOPIC)
+    return [] if diag is None else list(zip(diag.data_log_ns, _decode_all(scan, diag, DIAGNOSTICS_TOPIC)))
+
+
+def _cpu_percent(reports: list[tuple[int, Any]], raw: dict[str, _Raw]) -> dict[str, float]:
     """Mean ``cpu_percent`` per node over the /diagnostics reports received between the
     first and the last state (the run itself, not the start-up waits)."""
-    diag, states = raw.get(DIAGNOSTICS_TOPIC), raw.get(STATE_TOPIC)
-    if diag is None or states is None or not states.log_ns:
+    states = raw.get(STATE_TOPIC)
+    if not reports or states is None or not states.log_ns:
         return {}
     first, last = min(states.log_ns), max(states.log_ns)
     shares: dict[str, list[float]] = {}
-    for log_ns, msg in zip(diag.data_log_ns, _decode_all(scan, diag, DIAGNOSTICS_TOPIC)):
+    for log_ns, msg in reports:
         if not first <= log_ns <= last:
             continue
         for status in msg.status:
@@ -469,13 +475,10 @@ def _cpu_percent(scan, raw: dict[str, _Raw]) -> dict[str, float]:
 _DRIVER_SENT = ("published_total", "samples_total")
 
 
-def _driver_counts(scan, raw: dict[str, _Raw]) -> tuple[float | None, int | None, int | None]:
+def _driver_counts(reports: list[tuple[int, Any]]) -> tuple[float | None, int | None, int | None]:
     """(answered in period, late, watchdog trips) from the driver side's last report."""
-    diag = raw.get(DIAGNOSTICS_TOPIC)
-    if diag is None:
-        return None, None, None
     last = None
-    for log_ns, msg in zip(diag.data_log_ns, _decode_all(scan, diag, DIAGNOSTICS_TOPIC)):
+    for log_ns, msg in reports:
         for status in msg.status:
             values = {kv.key: kv.value for kv in status.values}
             sent = next((values[k] for k in _DRIVER_SENT if k in values), None)
@@ -525,7 +528,8 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
     p50, p99, pmax = _percentiles(latency)
     c50, c99, cmax = _percentiles(compute)
     clock = "system" if system_stamps else "simulated"
-    d_in_period, d_late, d_trips = _driver_counts(scan, raw)
+    reports = _diagnostics(scan, raw)
+    d_in_period, d_late, d_trips = _driver_counts(reports)
     return LoopHealth(
         period_s=None if period_ns is None else period_ns / _NS,
         states=int(s_samples.size), commands=int(c_samples.size), answered_in_period=in_period,
@@ -534,7 +538,7 @@ def _loop_health(raw: dict[str, _Raw], statuses: list, recording: dict[str, Any]
         commands_missing=int(s_samples.size - np.count_nonzero(answered)), commands_late=late,
         commands_without_state=orphans,
         compute_time_p50_s=c50, compute_time_p99_s=c99, compute_time_max_s=cmax,
-        recorder_missed=missed, recorder_lost=lost, cpu_percent=_cpu_percent(scan, raw),
+        recorder_missed=missed, recorder_lost=lost, cpu_percent=_cpu_percent(reports, raw),
         driver_answered_in_period=d_in_period, driver_late=d_late, driver_watchdog_trips=d_trips,
         clock=clock, latency_basis=basis)
 
