@@ -434,14 +434,15 @@ class PlantSimulator(Node):
         # taken (those up to t_k - h), the period ended and the state measured, spin to t_k
         # and publish (see spinning.SPIN_TIME).
         spin = round(self.values["spin_time"] * 1e9)
-        h = T // self.params.substeps  # as TimedPlant's boundaries
         k = 0
         while True:
             t_k = t0 + k * T
             while (left := t_k - spin - time.time_ns()) > 0:
                 self._wait(left, serve=False)  # commands are integrated as they come
-            while time.time_ns() <= t_k - h:
-                self._hot.take()  # spin_time > h: commands for the last substep still to come
+            if k > 0:  # spin_time longer than a substep: commands for the last one still to come
+                last_boundary = timed.boundary_ns(timed.substeps - 1)
+                while time.time_ns() <= last_boundary:
+                    self._hot.take()
             self._hot.take()  # what arrived since the wait (which may have timed out late)
             plant = timed.end_period() if k > 0 else timed.plant
             if self.samples is not None and k >= self.samples:
