@@ -19,9 +19,9 @@
    message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
    ``rclpy.spin``, what rclpy does out of the box) and tuned the way the loop's
-   nodes run (absolute deadlines and a spin to each, :class:`~hosm_ros.nodes.spinning.HotSubscriptions`,
-   frozen GC, ``SCHED_FIFO``). No control law and no plant run: this is what
-   rclpy on this machine can do.
+   nodes run (absolute deadlines and a spin to each,
+   :class:`~hosm_ros.nodes.spinning.HotSubscriptions`, frozen GC, ``SCHED_FIFO``).
+   No control law and no plant run: this is what rclpy on this machine can do.
 4. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
    the bag's loop health and tracking next to a lock-step run of the same
    settings (the deterministic reference).
@@ -208,8 +208,9 @@ def _pong(tuned: bool) -> int:
 
 def middleware_costs(calls: int = 2000) -> None:
     """Print what a loop's middleware calls cost here, in one process (no peer), as ratios:
-    a publish back to back and just after a 1 ms sleep (the wake-up penalty of a VM), and
-    a zero-timeout ``rcl_wait`` on one subscription against an empty take."""
+    a publish back to back and just after a 1 ms sleep (the wake-up penalty of a VM), a
+    zero-timeout ``rcl_wait`` on one subscription against an empty take, and a turn of
+    the executor over a loop node's other entities against the peek that spares it."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -252,7 +253,7 @@ def middleware_costs(calls: int = 2000) -> None:
               f"an empty take {taken:.1f} us ({waited / taken:.0f} x)")
         node.destroy_node()
         # A turn of the executor over a loop node's other entities (parameter and lifecycle
-        # services, timers), as HotSubscriptions.serve gives it 10 times a second.
+        # services, timers), and HotSubscriptions.peek_due, which decides whether one is needed.
         from .nodes.controller import NODE_NAME, Controller
         from .nodes.spinning import HotSubscriptions
 
@@ -406,13 +407,15 @@ class MachineLoad:
     def describe(self) -> str:
         if self.share is None:
             return "machine load not measurable here"
-        return f"machine meanwhile: {100 * self.share['steal']:.0f} % stolen by the host, {100 * self.share['idle']:.0f} % idle"
+        return (f"machine meanwhile: {100 * self.share['steal']:.0f} % stolen by the host, "
+                f"{100 * self.share['idle']:.0f} % idle")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
-    ap.add_argument("--skip-graph", action="store_true", help="the core, storage, middleware and ping-pong floor sections only")
+    ap.add_argument("--skip-graph", action="store_true",
+                    help="the core, storage, middleware and ping-pong floor sections only")
     ap.add_argument("--core-only", action="store_true", help="the core section only (no ROS)")
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tuned", action="store_true", help=argparse.SUPPRESS)
@@ -443,7 +446,8 @@ def main(argv: list[str] | None = None) -> int:
                 rows[timing] = _graph(timing, None, Path(tmp) / f"{timing}.mcap")
     from .cli.analyze import format_report
 
-    print("graph: one Figure 2 cycle, SISO, 32 kg; " + "; ".join(f"{t}: {load.describe()}" for t, load in loads.items()))
+    print("graph: one Figure 2 cycle, SISO, 32 kg; "
+          + "; ".join(f"{t}: {load.describe()}" for t, load in loads.items()))
     print(format_report([(name, row["analysis"]) for name, row in rows.items()]))
     lock, real = (rows[t]["analysis"].metrics for t in ("lockstep", "realtime"))
     print(f"real-time max error / lock-step max error = {real.max_error_m / lock.max_error_m:.2f}")

@@ -47,7 +47,7 @@ class TimedPlant:
     t0_ns : int
         ns, instant of sample 0 (the clock of the commands' reception stamps).
     watchdog : CommandWatchdog
-        Checked at every boundary; :meth:`command` tells it of each applied command.
+        Checked at every boundary; told of each command applied or retracted.
     u_max : float
         V, commands beyond it (or not finite) are rejected.
     on_trip : callable, optional

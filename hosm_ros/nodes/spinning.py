@@ -17,9 +17,9 @@ and the SIGINT guard condition (about 60 us per wait), takes every message they
 hold and calls each subscription's own callback; every :data:`SERVICE_PERIOD`
 it looks whether a timer of the node is due or a service has a request, and only
 then (or every :data:`FULL_TURN_PERIOD`) gives the node's executor a turn, so
-``ros2 param`` and the diagnostics timer still work. Callbacks are those given to ``create_subscription``:
-the node stays an ordinary rclpy node, and the executor alone would run it the
-same way, only slower.
+``ros2 param`` and the diagnostics timer still work. Callbacks are those given to
+``create_subscription``: the node stays an ordinary rclpy node, and the executor
+alone would run it the same way, only slower.
 
 (``rclpy.experimental.EventsExecutor`` would be the standard answer, but in these
 Jazzy wheels a node spun by it ignores SIGINT and SIGTERM and keeps a core 17 %
@@ -43,9 +43,9 @@ from rclpy.subscription import Subscription
 
 from hosm_ros.diagnostics import percentile
 
-__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority", "format_percentiles",
-           "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority", "set_stamp",
-           "try_shutdown"]
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority",
+           "format_percentiles", "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority",
+           "set_stamp", "try_shutdown"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the other entities are looked at (HotSubscriptions.serve)
 FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whatever is ready
@@ -114,8 +114,8 @@ class HotSubscriptions:
         (:meth:`peek_due`), and at least every :data:`FULL_TURN_PERIOD` whatever is
         ready (guard conditions, waitables: served by any turn, so usually by the
         diagnostics timer's, once a second). A turn of the executor costs 0.45-0.7 ms
-        of Python here (``make bench``), the peek ~0.1 ms; a loop with a deadline calls
-        this where it has time, and :meth:`spin_once` with ``serve`` false."""
+        of Python here, the peek a fraction of that (``make bench``); a loop with a
+        deadline calls this where it has time, and :meth:`spin_once` with ``serve`` false."""
         now = time.monotonic()
         if now - self._serviced < SERVICE_PERIOD:
             return
