@@ -177,7 +177,7 @@ def _pong(tuned: bool) -> int:
 
     from . import qos
     from .bringup import RT_PRIORITY
-    from .nodes.spinning import HotSubscriptions, set_realtime_priority
+    from .nodes.spinning import HotSubscriptions, set_realtime_priority, try_shutdown
 
     rclpy.init()
     node = rclpy.create_node("hosm_bench_pong")
@@ -202,7 +202,7 @@ def _pong(tuned: bool) -> int:
         pass
     finally:
         node.destroy_node()
-        rclpy.try_shutdown()
+        try_shutdown()  # stopped by SIGINT, with rclpy's own handler racing it
     return 0
 
 

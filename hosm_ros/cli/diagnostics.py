@@ -75,6 +75,7 @@ def main(argv=None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     from hosm_ros import qos
+    from hosm_ros.nodes.spinning import try_shutdown
 
     rclpy.init()
     node = rclpy.create_node("hosm_diagnostics_monitor")
@@ -126,7 +127,7 @@ def main(argv=None) -> int:
         return 0
     finally:
         node.destroy_node()
-        rclpy.try_shutdown()
+        try_shutdown()
 
 
 if __name__ == "__main__":
