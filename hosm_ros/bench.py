@@ -83,7 +83,7 @@ def core() -> None:
     from .core.batch import simulate_batch
     from .core.closedloop import simulate
     from .core.control import ControllerParams
-    from .core.gains import load_gain_table
+    from .core.gains import load_gain_table, surface_holdable
     from .core.nominal import fit_nominal_model
     from .core.plant import PlantParams
     from .core.trajectory import Trajectory
@@ -107,6 +107,10 @@ def core() -> None:
         p50, p99, mean = np.percentile(us, 50), np.percentile(us, 99), np.mean(us)
         print(f"  {mode}: p50 {p50:.1f} us ({p50 / budget:.2f} % of 1 ms), p99 {p99:.1f} us "
               f"({p99 / budget:.2f} %), mean {mean:.1f} us ({mean / budget:.2f} %)")
+    started = time.process_time()
+    surface_holdable(table.lambda_, PERIOD, ControllerParams().disturbance_ratio)
+    print(f"core: sampling check of the default table's {len(table.tau)} rows (the controller's start-up "
+          f"check, surface_holdable): {time.process_time() - started:.2f} s of CPU")
     print(f"core: off-line loop, closedloop.simulate, one Figure 2 cycle, SISO: "
           f"{trajectory.duration / scalar_rate:.2f} s for {trajectory.duration:.2f} s, {scalar_rate:.2f} x real time")
     print(f"core: batch loop, simulate_batch, Table 1 draws, {BATCH_DURATION:g} s each, SISO, one process")

@@ -7,7 +7,7 @@ back with two independent readers: ``mcap`` + ``mcap_ros2`` and ``rosbags``.
 import io
 import re
 import shutil
-import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -360,14 +360,17 @@ def test_chunks_are_small_and_closed_chunks_survive_a_crash(tmp_path):
     assert len(sizes) >= len(data) // per_chunk and max(sizes) <= CHUNK_SIZE + 200
 
 
-def test_flush_stale_closes_an_old_chunk(tmp_path):
+def test_flush_stale_closes_an_old_chunk(tmp_path, monkeypatch):
+    now = [100.0]  # s, the writer's steady clock, stepped by the test (a stall cannot age it)
+    monkeypatch.setattr('hosm_ros.bag.writer.time', types.SimpleNamespace(monotonic=lambda: now[0]))
     path = tmp_path / 'slow.mcap'
     bag = BagWriter(path, max_chunk_age_s=0.05)
     bag.add_topic('/clock', type_name(Clock))
     bag.add('/clock', 1, serialize_message(Clock()))
-    assert not bag.flush_stale()  # too young
+    now[0] += 0.05
+    assert not bag.flush_stale()  # not older than max_chunk_age_s yet
     size = path.stat().st_size
-    time.sleep(0.1)
+    now[0] += 0.001
     assert bag.flush_stale()
     assert path.stat().st_size > size  # the chunk is on disk
     bag.close()

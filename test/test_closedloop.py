@@ -45,8 +45,10 @@ def test_siso_light_mass_beats_the_bench(table):
 def test_mimo_nominal_mass_beats_the_bench(table):
     m = run(table, mode="mimo")
     assert m.max_error_m < 1.84e-3
+    assert m.rest_mean_error_m < 60e-6
+    assert m.pressure_error_mean_pa < 0.03e5
     assert m.pressure_error_max_pa < 0.06e5
-    assert m.within_limits
+    assert m.within_limits and not m.diverged
 
 
 def test_mimo_uses_less_air_than_siso(table):

@@ -74,6 +74,7 @@ def test_siso_law_gives_sigma3_equal_minus_alpha_sign_s(model, table):
     # independent sigma''' must give exactly -alpha sign(S) (+ y_ref''').
     ctrl = SlidingModeController(ControllerParams(mode="siso", alpha=50.0), model, table)
     rng = np.random.default_rng(1)
+    checked = 0
     for _ in range(50):
         meas = Meas(rng.uniform(-0.2, 0.2), rng.uniform(-0.5, 0.5), rng.uniform(2e5, 5e5), rng.uniform(2e5, 5e5), 0.0)
         ref = Ref(position=meas.position + rng.uniform(-1e-3, 1e-3), jerk=rng.uniform(-10, 10))
@@ -81,9 +82,11 @@ def test_siso_law_gives_sigma3_equal_minus_alpha_sign_s(model, table):
         out = ctrl.update(0.0, meas, ref)
         if out.saturated:
             continue
+        checked += 1
         s3 = sigma3_second_implementation(model, meas, out.u_p, out.u_n) - ref.jerk
         assert out.u_n == -out.u_p
         assert s3 == pytest.approx(-50.0 * math.copysign(1.0, out.surface), rel=1e-9, abs=1e-9)
+    assert checked > 10  # a law saturating everywhere (a wrong gamma_0) would check nothing
 
 
 def test_mimo_law_decouples_position_and_pressure(model, table):
@@ -202,12 +205,18 @@ def test_switching_gains_change_from_the_next_update(model, table):
 
 
 def test_switching_gains_refused_leave_the_law_as_it_was(model, table):
-    ctrl = SlidingModeController(ControllerParams(), model, table)
-    with pytest.raises(ParameterError, match="alpha_2"):
-        ctrl.set_switching_gains(alpha=1.0, alpha_2=-1.0)
-    assert ctrl.params == ControllerParams()
-    with pytest.raises(TypeError, match="u_max"):
-        ctrl.set_switching_gains(u_max=5.0)
+    # The output, not only the params record: a gain set before the check would show.
+    meas, ref = Meas(-0.1, 0.05, 3e5, 2.8e5), Ref(position=-0.1005, pressure_p=3.1e5)
+    for mode in ("siso", "mimo"):
+        ctrl = SlidingModeController(ControllerParams(mode=mode), model, table)
+        fresh = SlidingModeController(ControllerParams(mode=mode), model, table)
+        assert ctrl.update(0.0, meas, ref) == fresh.update(0.0, meas, ref)
+        with pytest.raises(ParameterError, match="alpha_2"):
+            ctrl.set_switching_gains(alpha=1.0, alpha_1=1.0, alpha_2=-1.0)
+        with pytest.raises(TypeError, match="u_max"):
+            ctrl.set_switching_gains(u_max=5.0)
+        assert ctrl.params == fresh.params
+        assert ctrl.update(T, meas, ref) == fresh.update(T, meas, ref)
 
 
 def test_reset_takes_no_derivative_across_the_gap(model, table):

@@ -201,7 +201,10 @@ def test_reference_reports_its_task(listener, tmp_path):
         assert _stop(proc) == 0, out.read_text()
     # Real time, no state yet: it publishes the initial rest ahead and waits for the loop
     # (WARN instead if its timer ran late by more than 10 ms on a loaded machine).
-    assert first.level == WARN or "waiting for the first state sample" in first.message, first.message
+    if first.level == WARN:
+        assert first.message.startswith("publishing late"), first.message
+    else:
+        assert first.level == OK and "waiting for the first state sample" in first.message, first.message
     v = _values(second)
     assert float(v["lookahead_ms"]) == 50.0
     assert float(v["ahead_ms"]) <= 50.0 + 1.0, v  # never more than the look-ahead ahead
@@ -220,9 +223,11 @@ def test_recorder_reports_its_recording(listener, tmp_path):
     assert all(s.level == OK for s in statuses), [s.message for s in statuses]
     v = _values(statuses[-1])
     assert v["path"] == str(path) and int(v["missed_gaps_total"]) == 0
-    # It records /diagnostics (its own reports and this test's listener's peers): the
-    # count grows, and the topics of the loop are still waiting for publishers.
-    assert int(v["messages_total"]) >= 1 and "/actuator/state" in v["topics_waiting"]
+    # It records /diagnostics (its own reports at least, one a second): the count grows
+    # over the reports, and the topics of the loop are still waiting for publishers.
+    counts = [int(_values(s)["messages_total"]) for s in statuses]
+    assert counts == sorted(counts) and counts[-1] > counts[0], counts
+    assert "/actuator/state" in v["topics_waiting"]
 
 
 def test_monitor_prints_every_node_once(tmp_path):

@@ -360,16 +360,6 @@ def test_at_interpolates_and_clamps(paper):
         paper.lambda_[0, 0] = 1.0  # read-only
 
 
-def test_at_is_fast(paper):
-    import time
-    ts = np.random.default_rng(1).uniform(-0.01, 0.11, 20000).tolist()
-    t0 = time.process_time()
-    for t in ts:
-        paper.at(t)
-    per_call = (time.process_time() - t0) / len(ts)
-    assert per_call < 20e-6  # 1 kHz loop: a few microseconds
-
-
 # --- files ---------------------------------------------------------------------------------------
 
 def test_save_load_round_trip_exact(tmp_path, paper):
@@ -387,6 +377,11 @@ def test_save_load_round_trip_exact(tmp_path, paper):
     assert "# epsilon: 0.005" in text and "# step: 0.0001" in text and "# disturbance_ratio: 0.5" in text
     assert any(line.startswith("# max_sampling_period: ") for line in text)
     assert "tau,l_1,l_2" in text
+    # The same rows read by numpy, not by load_gain_table: the file is a plain CSV.
+    rows = [line for line in text if not line.startswith("#")]
+    assert rows[0] == "tau,l_1,l_2"
+    data = np.loadtxt(rows[1:], delimiter=",")
+    assert np.array_equal(data[:, 0], paper.tau) and np.array_equal(data[:, 1:], paper.lambda_)
 
 
 def _corrupt(tmp_path, paper, edit):
@@ -549,11 +544,11 @@ def test_surface_holdable_regimes_and_homogeneity():
     assert exc.value.name == "disturbance_ratio"
 
 
-def test_whole_table_check_is_fast(paper):
-    import time
-    t0 = time.process_time()
+def test_whole_paper_table_holds_at_its_feasible_period(paper):
+    # README: the paper's tuning holds only up to T = 0.55 ms (its cost, a controller's
+    # start-up check, is a figure of make bench).
     assert surface_holdable(paper.lambda_, 4e-4, 0.5).all()
-    assert time.process_time() - t0 < 1.5
+    assert not surface_holdable(paper.lambda_, 1e-3, 0.5).all()
 
 
 # --- the command ---------------------------------------------------------------------------------

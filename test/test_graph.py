@@ -1,12 +1,11 @@
 """The whole graph through ``hosm-bringup``: lock-step equals ``hosm-sim``; real time tracks.
 
-* Lock-step, SISO and MIMO, the full Figure 2 task: the metrics computed from the
-  bag (``signals_from_bag`` -> ``compute_metrics`` with ``rest_mask``, pressure
-  metrics in MIMO only, exactly as :func:`hosm_ros.core.closedloop.simulate` calls
-  it) equal those of ``simulate`` with the same seed, and so do the signals, bit
-  for bit: the ROS graph runs the very same sequence of floating-point operations.
-  ``hosm-analyze --json`` on the bag prints what ``hosm-sim --json`` prints, and the
-  bag's settings hold every node parameter and the gain table's horizon.
+* Lock-step, SISO and MIMO, the full Figure 2 task: the bag's signals
+  (``signals_from_bag``) equal those of :func:`hosm_ros.core.closedloop.simulate`
+  with the same seed, bit for bit: the ROS graph runs the very same sequence of
+  floating-point operations. ``hosm-analyze --json`` on the bag prints the metrics
+  ``hosm-sim --json`` prints, and the bag's settings hold every node parameter and
+  the gain table's horizon.
 * Real time, 3 s: it runs, every sample's command is finite and within +-10 V, most
   samples are answered, and, when the machine let most commands arrive within their
   period, it tracks (max error below a loose bound). A machine that cannot hold the
@@ -33,13 +32,12 @@ import pytest
 import yaml
 
 pytest.importorskip("rclpy")
-bag_reader = pytest.importorskip("hosm_ros.bag.reader")
 
+from hosm_ros.bag import reader as bag_reader  # noqa: E402
 from hosm_ros.bench import MachineLoad  # noqa: E402
 from hosm_ros.core.closedloop import simulate  # noqa: E402
 from hosm_ros.core.control import ControllerParams  # noqa: E402
 from hosm_ros.core.gains import load_gain_table  # noqa: E402
-from hosm_ros.core.metrics import compute_metrics, rest_mask  # noqa: E402
 from hosm_ros.core.plant import PlantParams  # noqa: E402
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
@@ -77,21 +75,6 @@ def _run(name: str, *args: str, env: dict) -> str:
     return proc.stdout
 
 
-def _bag_metrics(signals: dict, mode: str, params: PlantParams):
-    """compute_metrics on the bag's signals, with the arguments closedloop.simulate gives it."""
-    s = signals
-    t = s["sample"] * T  # = the stamps (checked), as the floats hosm-sim computes: k * T
-    rest = rest_mask(t, s["velocity_ref"])
-    mimo = mode == "mimo"
-    return compute_metrics(
-        t, s["position"], s["position_ref"], s["u_p"], s["u_n"], s["saturated"].astype(bool), rest,
-        pressure_p=s["pressure_p"] if mimo else None,
-        pressure_ref=s["pressure_ref"] if mimo else None,
-        pressure_n=s["true_pressure_n"], air_consumed=s["air_consumed"],
-        stroke=params.stroke, p_min=params.p_exhaust, p_max=params.p_supply,
-    )
-
-
 def _same(a: float, b: float) -> bool:
     if isinstance(a, float) and math.isnan(a):
         return isinstance(b, float) and math.isnan(b)
@@ -102,8 +85,7 @@ def _same(a: float, b: float) -> bool:
 def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     bag, text = _bringup(tmp_path, ros_env, "--mode", mode, "--timing", "lockstep", "--seed", str(SEED),
                          timeout=LOCKSTEP_TIMEOUT)
-    plant = PlantParams(seed=SEED)
-    result = simulate(plant, ControllerParams(mode=mode), load_gain_table(config_file("gains_default.csv")),
+    result = simulate(PlantParams(seed=SEED), ControllerParams(mode=mode), load_gain_table(config_file("gains_default.csv")),
                       Trajectory(TrajectoryParams()))
     s = bag_reader.signals_from_bag(bag)
     n = len(result.signals["t"])
@@ -114,10 +96,8 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     for key in ("position", "velocity", "pressure_p", "pressure_n", "position_ref", "velocity_ref",
                 "pressure_ref", "u_p", "u_n", "surface", "sigma_2", "air_consumed", "true_pressure_n"):
         assert np.array_equal(s[key], result.signals[key]), key
-    ours = _bag_metrics(s, mode, plant).to_dict()
-    theirs = result.metrics.to_dict()
-    different = {k: (ours[k], theirs[k]) for k in theirs if not _same(ours[k], theirs[k])}
-    assert not different, different
+    assert np.array_equal(s["saturated"], result.signals["saturated"].astype(bool))
+    assert np.array_equal(s["phase"], result.signals["phase"])
 
     # What a user types: hosm-analyze on the bag prints what hosm-sim printed.
     analyzed = json.loads(_run("hosm-analyze", "--json", str(bag), env=ros_env))

@@ -259,6 +259,22 @@ def test_command_datagram_round_trip(seq, counts, flags):
     assert unpack_command(data).safe == bool(flags & FLAG_SAFE)
 
 
+def test_datagrams_have_the_documented_layout():
+    # Byte by byte against the table in hosm_ros/drivers/udp.py's docstring, assembled
+    # here without the module's format strings: a swapped field or byte order shows.
+    sample = pack_sample(RawSample(0x0102030405060708, -2, (1.5, -0.25, 2.0, 8.0), 0))
+    assert sample[:8] == b"HSMS" + bytes([1, 0, 0, 0])
+    assert sample[8:16] == bytes([8, 7, 6, 5, 4, 3, 2, 1])
+    assert sample[16:24] == b"\xfe" + b"\xff" * 7  # int64 -2, little-endian
+    assert sample[24:32] == bytes.fromhex("000000000000f83f")  # 1.5, IEEE 754 double LE
+    assert sample[32:40] == bytes.fromhex("000000000000d0bf")  # -0.25
+    assert sample[40:48] == bytes.fromhex("0000000000000040")  # 2.0
+    assert sample[48:56] == bytes.fromhex("0000000000002040")  # 8.0
+    command = pack_command(RawCommand(7, (1000, -1), FLAG_SAFE))
+    assert command == (b"HSMC" + bytes([1, 0]) + bytes([FLAG_SAFE, 0]) + bytes([7, 0, 0, 0, 0, 0, 0, 0])
+                       + bytes([0xE8, 0x03, 0, 0]) + b"\xff" * 4)
+
+
 def test_other_datagrams_are_refused():
     sample = pack_sample(RawSample(1, 2, (0.0, 0.0, 0.0, 0.0)))
     command = pack_command(RawCommand(1, (0, 0)))

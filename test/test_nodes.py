@@ -40,7 +40,6 @@ ROOT = Path(__file__).resolve().parent.parent
 GRAPH_TIMEOUT = 30.0  # s: a node's start (imports, nominal fit, table check) on a busy 2-core machine
 EXIT_TIMEOUT = 20.0  # s
 _COUNTER = itertools.count()
-HAS_RECORDER = importlib.util.find_spec("hosm_ros.nodes.bag_recorder") is not None
 
 STATE = ("/actuator/state", "hosm_ros_msgs/msg/ActuatorState")
 COMMAND = ("/actuator/command", "hosm_ros_msgs/msg/ValveCommand")
@@ -176,7 +175,6 @@ def test_node_namespaced_and_remapped(name, graph, ros_env, tmp_path):
     assert rc == 0, out.read_text()
 
 
-@pytest.mark.skipif(not HAS_RECORDER, reason="hosm_ros.nodes.bag_recorder not written yet")
 def test_recorder_in_graph_and_clean_exit(graph, ros_env, tmp_path):
     unique = _unique("bag_recorder")
     proc, out = _start("bag_recorder", f"path:={tmp_path / 'alone.mcap'}", env=ros_env, tmp_path=tmp_path,
@@ -187,6 +185,7 @@ def test_recorder_in_graph_and_clean_exit(graph, ros_env, tmp_path):
         deadline = time.monotonic() + GRAPH_TIMEOUT
         while "recording to" not in out.read_text() and time.monotonic() < deadline:
             time.sleep(0.1)
+        assert "recording to" in out.read_text(), out.read_text()
     finally:
         rc = _interrupt(proc, out) if proc.poll() is None else proc.returncode
     assert rc == 0, out.read_text()
@@ -236,8 +235,7 @@ def test_paper_table_forced_starts(graph, ros_env, tmp_path):
 
 
 # -- parameter tables -------------------------------------------------------------------------
-NODE_MODULES = ["plant_simulator", "controller", "reference", "hardware_driver"] + (
-    ["bag_recorder"] if HAS_RECORDER else [])
+NODE_MODULES = ["plant_simulator", "controller", "reference", "hardware_driver", "bag_recorder"]
 
 
 def _specs(name):
@@ -319,8 +317,10 @@ def _reference(sample, stamp_ns, position=-0.125):
     return m
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def controller(graph):
+    """A new controller per test: one test's last sample must not make the next one's
+    states "not newer" (FAULT_SAMPLE_ORDER) before the check a test is about."""
     from hosm_ros.nodes.controller import Controller
 
     node = Controller()
@@ -360,6 +360,9 @@ def test_controller_never_commands_nan(controller):
     controller._on_reference(_reference(1, t0 + 1_000_000, position=math.nan))
     controller._on_state(_state(0, t0, velocity=math.nan))
     controller._on_state(_state(1, t0 + 1_000_000))
+    assert [c.sample for c in commands] == [0, 1]
+    assert [s.fault for s in statuses] == [ControllerStatus.FAULT_INVALID_STATE,
+                                           ControllerStatus.FAULT_INVALID_REFERENCE]
     for c, s in zip(commands, statuses):
         assert (c.u_p, c.u_n) == (0.0, 0.0)
         assert s.phase == ControllerStatus.PHASE_FAULT

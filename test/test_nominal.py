@@ -12,10 +12,22 @@ def model():
     return fit_nominal_model(PlantParams())
 
 
-def test_fit_error_is_reported_and_small(model):
-    assert model.fit.relative_rms < 0.02
-    assert model.fit.relative_max < 0.15  # worst near supply pressure, where the law has a sqrt
-    assert model.fit.max_error >= model.fit.rms_error > 0
+def test_fit_error_is_small_off_the_fit_grid_and_not_understated(model):
+    # The error measured here, at random points between the fit grid's, with the plant's
+    # flow law: the model's own report (on its grid, which holds more of the extremes)
+    # must not say less.
+    params = PlantParams()
+    rng = np.random.default_rng(7)
+    u = rng.uniform(-params.u_max, params.u_max, 4000)
+    p = rng.uniform(params.p_exhaust, params.p_supply, 4000)
+    q = np.array([valve_flow(params, ui, pi)[0] for ui, pi in zip(u, p)])
+    err = np.array([model.flow(ui, pi) for ui, pi in zip(u, p)]) - q
+    full_scale = valve_flow(params, params.u_max, params.p_exhaust)[0]  # supply into an empty chamber
+    rms, worst = np.sqrt(np.mean(err**2)) / full_scale, np.max(np.abs(err)) / full_scale
+    assert rms < 0.01  # README: 0.45 % RMS of full-scale flow
+    assert worst < 0.15  # worst near supply pressure, where the law has a sqrt
+    assert model.fit.full_scale == pytest.approx(full_scale, rel=1e-9)
+    assert rms <= model.fit.relative_rms and worst <= model.fit.relative_max * 1.05
 
 
 def test_affine_model_reproduces_the_law_where_it_matters():

@@ -288,9 +288,16 @@ def test_ros_import_checker_catches_imports():
     assert ros_imports('import numpy\nfrom .msgs import x\nimport hosm_ros.core\n') == []
 
 
+def _core_files():
+    """The core's modules; the core moved or emptied is a failure, not a pass."""
+    files = sorted(CORE.rglob('*.py'))
+    assert {'control.py', 'gains.py', 'plant.py'} <= {p.name for p in files}, CORE
+    return files
+
+
 def test_core_imports_no_ros():
     """No module under hosm_ros/core imports rclpy or a message package."""
-    files = sorted(CORE.rglob('*.py')) if CORE.is_dir() else []
+    files = _core_files()
     offenders = []
     for path in files:
         for line, module in ros_imports(path.read_text(encoding='utf-8'), str(path)):
@@ -300,11 +307,8 @@ def test_core_imports_no_ros():
 
 def test_core_loads_no_ros_transitively(ros_env):
     """Importing every core module, in a fresh interpreter, loads no ROS module."""
-    files = sorted(CORE.rglob('*.py')) if CORE.is_dir() else []
     modules = ['.'.join(p.relative_to(REPO).with_suffix('').parts).removesuffix('.__init__')
-               for p in files]
-    if not modules:
-        return
+               for p in _core_files()]
     check = ('import importlib, sys\n'
              f'for m in {modules!r}:\n'
              '    importlib.import_module(m)\n'

@@ -56,17 +56,23 @@ def test_orifice_is_choked_below_critical_ratio_and_zero_at_equal_pressure():
     assert orifice_flow(c, 3e5, 4e5, b, T) == -orifice_flow(c, 4e5, 3e5, b, T)
 
 
-def test_supply_draw_is_accounted_as_air_consumed():
-    params = PlantParams(noise=False, p_p0=2e5)
+def test_air_consumed_is_the_mass_gained_by_the_supplied_chamber():
+    # Mass conservation, independent of the supply-flow bookkeeping: isothermal (k = 1),
+    # no leak, P on supply and N on exhaust, so all the air drawn from the supply is in
+    # chamber P, whose mass is p_P V_P / (r T) (ideal gas).
+    params = PlantParams(noise=False, p_p0=2e5, k=1.0, leak=0.0)
     plant = Plant(params)
-    expected = 0.0
+
+    def mass_p():
+        volume = params.dead_volume_p + params.area_p * (params.stroke / 2 + plant.x[POS])
+        return plant.x[P_P] * volume / (params.r * params.T)
+
+    m0 = mass_p()
     for _ in range(50):
-        truth = plant.truth()
         plant.step(5.0, -5.0)
-        expected += truth.supply_mass_flow * params.sampling_period
-    # Rectangle rule vs the integrated flow: within a few percent.
-    assert plant.truth().air_consumed == pytest.approx(expected, rel=0.05)
-    assert plant.truth().air_consumed > 0
+    gained = mass_p() - m0
+    assert gained > 1e-4  # kg: the chamber did fill (0.73 g in 50 ms)
+    assert plant.truth().air_consumed == pytest.approx(gained, rel=1e-6)
 
 
 def test_friction_is_odd_and_bounded():

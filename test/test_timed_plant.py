@@ -60,11 +60,12 @@ def sequential(params, timeout_ns, commands, periods):
     return states, verdicts, trips
 
 
-def timed(params, timeout_ns, commands, periods, late_drains, spins=None):
+def timed(params, timeout_ns, commands, periods, late_drains, spins=None, receive_steps=None):
     """The node's use of TimedPlant: each command passed as it is taken, end_period at
     t_k less the spin (``spins[k]`` ns, default 0; what arrives in the spin after the
     last boundary is passed after it), integrate after publishing. At the periods in ``late_drains`` the node
-    woke late: commands that arrived up to 2.5 periods after t_k are passed first."""
+    woke late: commands that arrived up to 2.5 periods after t_k are passed first.
+    ``receive_steps``, a list: the RK4 substeps each ``receive`` ran are appended to it."""
     T_NS = round(params.sampling_period * 1e9)
     verdicts, trips = [], []
     wd = CommandWatchdog(timeout_ns)
@@ -88,7 +89,10 @@ def timed(params, timeout_ns, commands, periods, late_drains, spins=None):
         else:  # the node spins taking commands until past the last boundary, t_end - h at most
             taken_until = max(t_end - (spins[k] if spins else 0), t_end - T_NS // params.substeps)
         while pending and pending[0][0] <= taken_until:
+            before = steps[0]
             tp.receive(*pending.pop(0))
+            if receive_steps is not None:
+                receive_steps.append(steps[0] - before)
         before = steps[0]
         states.append(tp.end_period().x)
         end_steps.append(steps[0] - before)
@@ -160,7 +164,13 @@ def test_state_is_ready_at_the_sample_instant():
     params = replace(PlantParams(), noise=False)
     T_NS = round(params.sampling_period * 1e9)
     h = T_NS // params.substeps
-    commands = [(T0_NS + k * T_NS + T_NS // 2, k, 1.0, -1.0, k) for k in range(50)]
+    commands = [(T0_NS + k * T_NS + T_NS // 2, k, (-1.0) ** k, -(-1.0) ** k, k) for k in range(50)]
     commands.append((T0_NS + 50 * T_NS + T_NS - h - h // 2, 50, 2.0, -2.0, 50))
-    *_, end_steps = timed(params, 5_000_000, commands, 51, late_drains=set())
+    received = []
+    *_, end_steps = timed(params, 5_000_000, commands, 51, late_drains=set(), receive_steps=received)
     assert end_steps == [0] * 51
+    # Each mid-period command (0.5 T) redoes the substeps from boundary 3 (0.6 T) on, the
+    # last command only the last substep; the first integrates its whole period (nothing
+    # was integrated ahead of it).
+    assert params.substeps == 5
+    assert received == [5] + [2] * 49 + [1]
