@@ -22,14 +22,18 @@
    nodes run (absolute deadlines and a spin to each,
    :class:`~hosm_ros.nodes.spinning.HotSubscriptions`, frozen GC, ``SCHED_FIFO``).
    No control law and no plant run: this is what rclpy on this machine can do.
-4. **Graph**: ``hosm-bringup --timing realtime`` for one Figure 2 cycle, then
-   the bag's loop health and tracking next to a lock-step run of the same
-   settings (the deterministic reference).
+4. **Graph**: ``hosm-bringup`` for one Figure 2 cycle, lock-step once and in real
+   time ``--realtime-runs`` times (noise seeds 0, 1, ...), each bag's loop health and
+   tracking side by side. One run's max error is one sample's and the sensor noise
+   decides it as much as the loop (0.130-0.251 mm over 16 seeds, lock-step): the
+   real-time runs' mean is compared with the lock-step mean over ``--seeds`` noise
+   seeds, run off-line (``hosm-sim --seeds``, which the lock-step graph equals bit
+   for bit).
 
 Figures are printed, never asserted: these machines are shared and noisy, so
 compare the graph with the floor measured in the same run.
 
-Usage: ``python -m hosm_ros.bench [--duration S] [--skip-graph | --core-only]``.
+Usage: ``python -m hosm_ros.bench [--duration S] [--realtime-runs N] [--seeds N] [--skip-graph | --core-only]``.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "ping_pong", "control_step_costs", "core", "storage_cost"]
+__all__ = ["main", "ping_pong", "control_step_costs", "core", "storage_cost", "tracking_comparison"]
 
 PERIOD = 1e-3  # s, the loop's sampling period
 BATCH_SIZES = (1, 32, 256, 1024)  # runs per batch of the core section's ladder
@@ -372,8 +376,9 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
     }
 
 
-def _graph(timing: str, duration: float | None, bag: Path) -> dict:
-    cmd = [sys.executable, "-m", "hosm_ros.bringup", "--mode", "siso", "--timing", timing, "--bag", str(bag)]
+def _graph(timing: str, duration: float | None, bag: Path, seed: int = 0) -> dict:
+    cmd = [sys.executable, "-m", "hosm_ros.bringup", "--mode", "siso", "--timing", timing, "--bag", str(bag),
+           "--seed", str(seed)]
     if duration is not None:
         cmd += ["--duration", str(duration)]
     started = time.perf_counter()
@@ -418,6 +423,9 @@ class MachineLoad:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hosm_ros.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="s, length of the ping-pong")
+    ap.add_argument("--realtime-runs", type=int, default=3, help="real-time graph runs, noise seeds 0 to N-1")
+    ap.add_argument("--seeds", type=int, default=16,
+                    help="noise seeds of the lock-step tracking spread the real-time runs are compared with")
     ap.add_argument("--skip-graph", action="store_true",
                     help="the core, storage, middleware and ping-pong floor sections only")
     ap.add_argument("--core-only", action="store_true", help="the core section only (no ROS)")
@@ -443,20 +451,41 @@ def main(argv: list[str] | None = None) -> int:
         )
     if args.skip_graph:
         return 0
+    runs = [("lockstep", "lockstep", 0)] + [(f"realtime-{i}", "realtime", i) for i in range(args.realtime_runs)]
     with tempfile.TemporaryDirectory() as tmp:
         rows, loads = {}, {}
-        for timing in ("lockstep", "realtime"):
-            with MachineLoad() as loads[timing]:
-                rows[timing] = _graph(timing, None, Path(tmp) / f"{timing}.mcap")
+        for name, timing, seed in runs:
+            with MachineLoad() as loads[name]:
+                rows[name] = _graph(timing, None, Path(tmp) / f"{name}.mcap", seed)
     from .cli.analyze import format_report
 
-    print("graph: one Figure 2 cycle, SISO, 32 kg; "
-          + "; ".join(f"{t}: {load.describe()}" for t, load in loads.items()))
+    print("graph: one Figure 2 cycle, SISO, 32 kg, noise seed N of realtime-N (lock-step: 0); "
+          + "; ".join(f"{name}: {load.describe()}" for name, load in loads.items()))
     print(format_report([(name, row["analysis"]) for name, row in rows.items()]))
-    lock, real = (rows[t]["analysis"].metrics for t in ("lockstep", "realtime"))
-    print(f"real-time max error / lock-step max error = {real.max_error_m / lock.max_error_m:.2f}")
+    lock = rows["lockstep"]["analysis"].metrics
     print(f"lock-step run: {lock.duration_s / rows['lockstep']['wall_s']:.2f} x real time (wall clock, bring-up included)")
+    if args.realtime_runs:
+        print(tracking_comparison([rows[name]["analysis"].metrics.max_error_m for name, timing, _ in runs
+                                   if timing == "realtime"], args.seeds))
     return 0
+
+
+def tracking_comparison(realtime_errors: list[float], seeds: int) -> str:
+    """The real-time runs' max errors (m) against the lock-step spread over ``seeds``
+    noise seeds (off-line, the lock-step graph bit for bit): one line."""
+    from .cli.sim import gains_path, simulate_seeds
+    from .core.control import ControllerParams
+    from .core.gains import load_gain_table
+    from .core.plant import PlantParams
+    from .core.trajectory import Trajectory
+
+    spread = [r["max_error_m"] for r in simulate_seeds(PlantParams(), ControllerParams(), load_gain_table(
+        gains_path("default")), Trajectory(), range(seeds))]
+    lock, real = float(np.mean(spread)), float(np.mean(realtime_errors))
+    return (f"tracking, max |position error|: lock-step over {seeds} noise seeds (hosm-sim --seeds {seeds}) "
+            f"mean {lock * 1e3:.3f} mm ({min(spread) * 1e3:.3f}-{max(spread) * 1e3:.3f}); real time "
+            f"{', '.join(f'{e * 1e3:.3f}' for e in realtime_errors)} mm, mean {real * 1e3:.3f}: "
+            f"{real / lock:.2f} x the lock-step mean")
 
 
 if __name__ == "__main__":

@@ -33,6 +33,26 @@ def test_plot_writes_a_png(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_seeds_summarize_the_single_runs(capsys):
+    # --seeds runs seeds 5, 6, 7 (the first here, the others in worker processes): each
+    # the same as that seed's run alone, and mean, min and max over them.
+    common = ["--duration", "0.8", "--delay", "1", "--json"]
+    assert sim.main(["--seed", "5", "--seeds", "3", *common]) == 0
+    out = json.loads(capsys.readouterr().out)
+    alone = []
+    for seed in (5, 6, 7):
+        assert sim.main(["--seed", str(seed), *common]) == 0
+        alone.append(json.loads(capsys.readouterr().out))
+    assert out["settings"]["seeds"] == [5, 6, 7] and out["settings"]["command_delay"] == 1
+    for run, single in zip(out["runs"], alone):
+        assert run == {k: v for k, v in single.items() if k != "settings"}
+    chatter = [a["chattering_v"] for a in alone]
+    assert len(set(chatter)) == 3  # the seeds do differ
+    assert out["mean"]["chattering_v"] == pytest.approx(sum(chatter) / 3, rel=1e-12)
+    assert (out["min"]["chattering_v"], out["max"]["chattering_v"]) == (min(chatter), max(chatter))
+    assert out["mean"]["samples"] == alone[0]["samples"] and out["mean"]["within_limits"] is True
+
+
 @pytest.mark.parametrize("argv,name", [(["--mass", "-1"], "mass_factor"), (["--friction", "0"], "dry_friction_factor"),
                                        (["--alpha", "-5"], "alpha")])
 def test_bad_parameter_exits_2_naming_it(argv, name):

@@ -8,13 +8,21 @@ Examples
     hosm-sim --mode siso --mass 17 --json     # the paper's robustness case
     hosm-sim --mode mimo --plot mimo.png      # Figures 6-7
     hosm-sim --gains paper --force            # the paper's own tuning
+    hosm-sim --seeds 16 --delay 1             # 16 noise seeds, commands one period late
+
+One run's max error is one sample's: the sensor noise decides it as much as the
+loop does (0.130-0.251 mm over 16 seeds of the default SISO run). ``--seeds N``
+runs the seeds ``--seed`` to ``--seed + N - 1`` and prints each metric's mean,
+min and max over them, the figure to compare two settings by.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
 from ..core.closedloop import simulate
@@ -27,7 +35,7 @@ from ..paths import config_file
 from . import json_text
 from .plant_options import add_plant_arguments, plant_fields
 
-__all__ = ["main", "build_parser", "setup_from_args", "format_table", "PAPER"]
+__all__ = ["main", "build_parser", "setup_from_args", "format_table", "simulate_seeds", "seed_summary", "PAPER"]
 
 # The paper's bench figures (sections 4.2 and 5.2), for the side-by-side table.
 PAPER = {
@@ -73,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--alpha2", type=float, default=None, help=f"Pa/s, MIMO pressure gain (default {c.alpha_2:g})")
     ap.add_argument("--acceleration", choices=ACCELERATION_SOURCES, default="derivative", help="sigma_ddot source")
     ap.add_argument("--delay", type=int, default=0, help="samples: apply each command that many periods late")
-    ap.add_argument("--plot", metavar="FILE", help="write the paper's figures to a PNG")
+    ap.add_argument("--seeds", type=int, default=1, help="runs, one per noise seed from --seed on: "
+                    "each metric's mean, min and max over them")
+    ap.add_argument("--plot", metavar="FILE", help="write the paper's figures to a PNG (one run)")
     ap.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     return ap
 
@@ -86,6 +96,43 @@ def setup_from_args(args: argparse.Namespace):
         if value is not None:
             ctrl = replace(ctrl, **{name: value})
     return plant, ctrl, TrajectoryParams()
+
+
+def _run_seed(job) -> dict:
+    plant, ctrl, table, traj, duration, delay = job
+    return simulate(plant, ctrl, table, traj, duration=duration, command_delay=delay).metrics.to_dict()
+
+
+def simulate_seeds(plant: PlantParams, ctrl: ControllerParams, table, traj: Trajectory, seeds,
+                   duration: float | None = None, delay: int = 0, jobs: int | None = None) -> list[dict]:
+    """The metrics (dicts) of :func:`~hosm_ros.core.closedloop.simulate` for ``plant`` with
+    each of ``seeds`` as its noise seed, in ``jobs`` processes (default: all cores)."""
+    work = [(replace(plant, seed=seed), ctrl, table, traj, duration, delay) for seed in seeds]
+    workers = min(len(work), jobs or os.cpu_count() or 1)
+    if workers <= 1:
+        return [_run_seed(job) for job in work]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(_run_seed, work))
+
+
+def seed_summary(runs: list[dict]) -> dict[str, dict]:
+    """``{"mean": ..., "min": ..., "max": ...}``, each a metrics dict over ``runs`` (NaN
+    where a metric is not defined, within_limits where every run was)."""
+    out = {}
+    for name, fn in (("mean", lambda v: sum(v) / len(v)), ("min", min), ("max", max)):
+        row = {}
+        for key in runs[0]:
+            values = [r[key] for r in runs]
+            if all(v == values[0] for v in values):
+                row[key] = values[0]  # the same in every run (samples, duration, no NaN)
+            elif isinstance(values[0], bool):
+                row[key] = all(values) if key == "within_limits" else any(values)
+            elif all(isinstance(v, (int, float)) and not math.isnan(v) for v in values):
+                row[key] = fn(values)
+            else:
+                row[key] = float("nan")
+        out[name] = row
+    return out
 
 
 def format_table(columns: list[tuple[str, dict]], paper: dict | None = None) -> str:
@@ -108,18 +155,27 @@ def format_table(columns: list[tuple[str, dict]], paper: dict | None = None) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error(f"--seeds: must be at least 1, got {args.seeds}")
+    if args.seeds > 1 and args.plot:
+        ap.error("--plot: draws one run; leave out --seeds")
     try:
         plant, ctrl, traj_params = setup_from_args(args)
         table = load_gain_table(gains_path(args.gains))
         traj = Trajectory(traj_params)
         result = simulate(plant, ctrl, table, traj, duration=args.duration, command_delay=args.delay)
+        runs = [result.metrics.to_dict()]
+        if args.seeds > 1:
+            runs += simulate_seeds(plant, ctrl, table, traj, range(args.seed + 1, args.seed + args.seeds),
+                                   duration=args.duration, delay=args.delay)
     except HosmError as exc:
         print(f"hosm-sim: error: {exc}", file=sys.stderr)
         return 2
     if result.warning:
         print(f"hosm-sim: warning: {result.warning}", file=sys.stderr)
-    metrics = result.metrics.to_dict()
+    metrics = runs[0]
     settings = {
         "mode": args.mode,
         "mass_kg": args.mass,
@@ -138,14 +194,21 @@ def main(argv: list[str] | None = None) -> int:
         from ..plotting import plot_run
 
         plot_run(result.signals, args.plot, title=f"hosm-sim {args.mode}, {args.mass:g} kg, gains {args.gains}")
-    if args.json:
+    seeds = f"seed {args.seed}" if args.seeds == 1 else f"seeds {args.seed}-{args.seed + args.seeds - 1}"
+    if args.json and args.seeds == 1:
         print(json_text({**metrics, "settings": settings}))
+    elif args.json:
+        settings["seeds"] = list(range(args.seed, args.seed + args.seeds))
+        print(json_text({**seed_summary(runs), "runs": runs, "settings": settings}))
     else:
         print(
             f"hosm-sim: {args.mode.upper()}, {args.mass:g} kg, gains '{args.gains}' "
-            f"(t_F={table.t_F:g} s, epsilon={table.epsilon:g} s), noise {args.noise}, seed {args.seed}"
+            f"(t_F={table.t_F:g} s, epsilon={table.epsilon:g} s), noise {args.noise}, {seeds}"
+            + (f", each command applied {args.delay} period{'s' if args.delay > 1 else ''} late" if args.delay else "")
         )
-        print(format_table([("simulated", metrics)], PAPER.get((args.mode, args.mass), {})))
+        columns = ([("simulated", metrics)] if args.seeds == 1 else
+                   [(f"{name} of {args.seeds}", row) for name, row in seed_summary(runs).items()])
+        print(format_table(columns, PAPER.get((args.mode, args.mass), {})))
     return 0
 
 
