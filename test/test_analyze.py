@@ -31,19 +31,13 @@ from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams
 from hosm_ros.plotting import FIGURES
 from recording import TYPES
+from messages import NS, stamped
 
-NS = 1_000_000_000
 DURATION = 2.5  # s: the first rest, the first move and the start of the second rest
 # Receive time at the recorder after the stamp, ns (a command 0.4 ms after its state).
 DELAY = {'/reference': 0, '/actuator/state': 100_000, '/plant/truth': 120_000,
          '/actuator/command': 400_000, '/controller/status': 450_000}
 PNG = b'\x89PNG\r\n\x1a\n'
-
-
-def stamped(msg, ns):
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, NS)
-    msg.header.frame_id = 'actuator'
-    return msg
 
 
 def bag_of_run(path, result, mode, settings, chatter=False):

@@ -37,16 +37,10 @@ from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.bag.recover import recover
 from hosm_ros.cli import bag as bag_cli
 from recording import RECORDER, STOP_TIMEOUT, Recorder
+from messages import NS, stamped
 
-NS = 1_000_000_000
 STATE = 'hosm_ros_msgs/msg/ActuatorState'
 COMMAND = 'hosm_ros_msgs/msg/ValveCommand'
-
-
-def stamped(msg, ns):
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, NS)
-    msg.header.frame_id = 'actuator'
-    return msg
 
 
 # --- the two readers -------------------------------------------------------------------

@@ -39,8 +39,8 @@ from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams
 from hosm_ros.nodes.bag_player import DEFAULT_DEPTH, UNKNOWN_DEPTH, parse_remap, qos_from_offers
 from recording import TYPES
+from messages import NS, stamped
 
-NS = 1_000_000_000
 T0 = 5 * NS  # ns, stamp of sample 0 (simulated time, as a lock-step bag has)
 DURATION = 1.0  # s: the first rest and the start of the first move
 LOOKAHEAD = 20  # samples: references logged this far ahead of their instant
@@ -58,12 +58,6 @@ def bag_qos(profile, history='keep_last'):
 OFFERS = {'/actuator/state': bag_qos(qos.STATE), '/reference': bag_qos(qos.REFERENCE),
           '/actuator/command': [QosProfile(history='unknown', depth=0, reliability='best_effort')],
           '/controller/status': bag_qos(qos.STATUS), '/plant/truth': bag_qos(qos.TRUTH)}
-
-
-def stamped(msg, ns):
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, NS)
-    msg.header.frame_id = 'actuator'
-    return msg
 
 
 def references(result):

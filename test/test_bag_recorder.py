@@ -30,6 +30,7 @@ from rosgraph_msgs.msg import Clock
 from hosm_ros import qos
 from hosm_ros.bag import BagReadError, read_bag, read_metadata, sample_from_cdr, signals_from_bag
 from recording import MATCH_TIMEOUT, RECORDER, STOP_TIMEOUT, Recorder
+from messages import stamped
 
 PERIOD = 0.001  # s, 1 kHz
 SETTINGS = {'mode': 'siso', 'mass': 32, 'note': 'bench 1'}
@@ -45,11 +46,9 @@ def publish_at_1khz(samples, tick):
         tick(k)
 
 
-def stamped(cls, k, **fields):
-    msg = cls(sample=k, **fields)
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
-    msg.header.frame_id = 'actuator'
-    return msg
+def stamped_now(cls, k, **fields):
+    """A ``cls`` message with ``sample`` k, stamped now (system clock)."""
+    return stamped(cls(sample=k, **fields), time.time_ns())
 
 
 def read_with_mcap(path):
@@ -81,10 +80,10 @@ def recording(node, tmp_path_factory):
 
         def tick(k):  # state k, then the command answering it
             if k not in hole:
-                sent_states.append(stamped(ActuatorState, k, position=k * 1e-4,
+                sent_states.append(stamped_now(ActuatorState, k, position=k * 1e-4,
                                            pressure_p=3e5 + k))
                 state_pub.publish(sent_states[-1])
-            sent_commands.append(stamped(ValveCommand, k, u_p=k * 1e-3, u_n=-k * 1e-3))
+            sent_commands.append(stamped_now(ValveCommand, k, u_p=k * 1e-3, u_n=-k * 1e-3))
             command_pub.publish(sent_commands[-1])
 
         publish_at_1khz(range(2000), tick)
@@ -213,7 +212,7 @@ def test_sigterm_closes_the_file_and_best_effort_clock_is_matched(node, tmp_path
         depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     try:
         recorder.wait_matched([pub, clock_pub])
-        publish_at_1khz(range(300), lambda k: pub.publish(stamped(ActuatorState, k)))
+        publish_at_1khz(range(300), lambda k: pub.publish(stamped_now(ActuatorState, k)))
         for k in range(50):
             clock_pub.publish(Clock(clock=Time(sec=k)))
             time.sleep(0.01)
@@ -253,7 +252,7 @@ def test_exception_in_a_callback_still_leaves_a_valid_file(node, tmp_path):
         deadline = time.monotonic() + MATCH_TIMEOUT
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
-        pub.publish(stamped(ActuatorState, 7))
+        pub.publish(stamped_now(ActuatorState, 7))
         rc = proc.wait(timeout=STOP_TIMEOUT)
     finally:
         if proc.poll() is None:
@@ -274,7 +273,7 @@ def test_sigkill_leaves_the_closed_chunks_readable(node, tmp_path):
     pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
     try:
         recorder.wait_matched([pub])
-        publish_at_1khz(range(1200), lambda k: pub.publish(stamped(ActuatorState, k)))
+        publish_at_1khz(range(1200), lambda k: pub.publish(stamped_now(ActuatorState, k)))
         time.sleep(0.3)
         recorder.proc.kill()
         recorder.proc.wait(timeout=10)

@@ -41,18 +41,11 @@ from hosm_ros.bag.recover import (
 )
 from hosm_ros.cli import bag as bag_cli
 from recording import MATCH_TIMEOUT, RECORDER
+from messages import NS, stamped
 
-NS = 1_000_000_000
 T_NS = 1_000_000  # 1 kHz
 N = 1500  # samples per topic: ~14 chunks of 32 KiB
 SETTINGS = {'mode': 'mimo', 'mass_kg': '17', 'gains': 'default'}
-
-
-def stamped(cls, ns, **fields):
-    msg = cls(**fields)
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, NS)
-    msg.header.frame_id = 'actuator'
-    return msg
 
 
 def write_bag(path, compression=CompressionType.NONE, n=N):
@@ -66,9 +59,9 @@ def write_bag(path, compression=CompressionType.NONE, n=N):
         for k in range(n):
             ns = 100 * NS + k * T_NS
             bag.add('/actuator/state', ns + 50_000, serialize_message(stamped(
-                ActuatorState, ns, sample=k, position=k * 1e-5, pressure_p=3e5 + k)), ns, sequence=k)
+                ActuatorState(sample=k, position=k * 1e-5, pressure_p=3e5 + k), ns)), ns, sequence=k)
             bag.add('/actuator/command', ns + 400_000, serialize_message(stamped(
-                ValveCommand, ns, sample=k, u_p=k * 1e-3, u_n=-k * 1e-3)), ns, sequence=k)
+                ValveCommand(sample=k, u_p=k * 1e-3, u_n=-k * 1e-3), ns)), ns, sequence=k)
             if k % 10 == 0:
                 bag.add('/chatter', ns + 1000, serialize_message(String(data=f'hello {k}')), ns)
         bag.add_metadata('extra', {'note': 'kept by recover'})
@@ -382,7 +375,7 @@ def test_sigkill_of_the_recorder_then_recover(node, tmp_path, quiet_s):
                 delay = start + published * 1e-3 - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-                pub.publish(stamped(ActuatorState, time.time_ns(), sample=published))
+                pub.publish(stamped(ActuatorState(sample=published), time.time_ns()))
                 published += 1
                 if first is None and path.stat().st_size > empty:
                     first, timed = published, time.perf_counter()

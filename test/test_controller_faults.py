@@ -53,6 +53,7 @@ from hosm_ros.core.gains import load_gain_table  # noqa: E402
 from hosm_ros.core.nominal import fit_nominal_model  # noqa: E402
 from hosm_ros.core.plant import PlantParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
+from messages import Capture, stamp_ns, stamped  # noqa: E402
 
 BIN = Path(sys.executable).parent
 T_NS = 1_000_000  # the sampling period, ns
@@ -78,15 +79,6 @@ REF = dict(position=-0.125, pressure_p=2.85e5)
 # reaching phase (a recovery that did not restart the algorithm would show).
 MIRRORED = dict(position=2 * REF["position"] - STATE["position"])
 FAULT = {v: k for k, v in vars(ControllerStatus).items() if k.startswith("FAULT_") and isinstance(v, int)}
-
-
-def _ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
-def _stamp(msg, ns: int):
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
-    return msg
 
 
 def _law(alpha: float = ControllerParams().alpha):
@@ -158,11 +150,11 @@ class Harness:
         """Publish the next state (STATE with ``fields``) and the references ahead of it;
         return its stamp (ns). ``sample``: its number (default: the previous + 1)."""
         while self.next_ref <= self.j + LOOKAHEAD:
-            self.ref_pub.publish(_stamp(Reference(sample=self.next_ref, **REF), self.stamp_ns(self.next_ref)))
+            self.ref_pub.publish(stamped(Reference(sample=self.next_ref, **REF), self.stamp_ns(self.next_ref)))
             self.next_ref += 1
         self.sample = self.sample if sample is None else sample
         stamp = self.stamp_ns(self.j)
-        self.state_pub.publish(_stamp(ActuatorState(sample=self.sample, **{**STATE, **fields}), stamp))
+        self.state_pub.publish(stamped(ActuatorState(sample=self.sample, **{**STATE, **fields}), stamp))
         self.j += 1
         self.sample += 1
         return stamp
@@ -174,7 +166,7 @@ class Harness:
         def both():  # the first of each: a watchdog trip may answer the same stamp later
             for key, store in (("c", self.commands), ("s", self.statuses)):
                 for _, m in self.snapshot(store):
-                    if _ns(m.header.stamp) == stamp:
+                    if stamp_ns(m.header.stamp) == stamp:
                         found[key] = m
                         break
             return len(found) == 2
@@ -367,10 +359,10 @@ def test_invalid_states_never_reach_the_command(harness, start):
     # The same state twice (same sample and stamp): answered once, no fault, no retraction.
     stamp = harness.publish()
     harness.answer(stamp)
-    harness.state_pub.publish(_stamp(ActuatorState(sample=harness.sample - 1, **STATE), stamp))
+    harness.state_pub.publish(stamped(ActuatorState(sample=harness.sample - 1, **STATE), stamp))
     c, s = harness.step()
     assert s.fault == ControllerStatus.FAULT_NONE and (c.u_p, c.u_n) == (law.u_p, law.u_n)
-    assert [_ns(m.header.stamp) for _, m in harness.snapshot(harness.commands)].count(stamp) == 1
+    assert [stamp_ns(m.header.stamp) for _, m in harness.snapshot(harness.commands)].count(stamp) == 1
     commands = harness.snapshot(harness.commands)
     assert len(commands) >= 4 * len(BAD_STATES)
     _within_limits(commands)
@@ -378,7 +370,7 @@ def test_invalid_states_never_reach_the_command(harness, start):
 
 # -- the state watchdog ----------------------------------------------------------------------
 def _answered_fraction(harness, published) -> float:
-    stamps = {_ns(c.header.stamp) for _, c in harness.snapshot(harness.commands)}
+    stamps = {stamp_ns(c.header.stamp) for _, c in harness.snapshot(harness.commands)}
     return sum(stamp in stamps for _, stamp in published) / max(len(published), 1)
 
 
@@ -397,7 +389,7 @@ def test_state_watchdog_trips_and_recovers(harness, start):
         # The trip answers the last state before the stop, with the safe command.
         def trip():
             return [(t, s) for t, s in harness.snapshot(harness.statuses)
-                    if _ns(s.header.stamp) == stamp_last and s.fault == ControllerStatus.FAULT_NO_STATE]
+                    if stamp_ns(s.header.stamp) == stamp_last and s.fault == ControllerStatus.FAULT_NO_STATE]
         time.sleep(0.05)  # the 50 ms stop
         # A controller stalled for most of it would see the next state before its deadline
         # and never trip: the stop then lasts until the trip is seen (the bound is not
@@ -408,13 +400,13 @@ def test_state_watchdog_trips_and_recovers(harness, start):
         t_trip, s_trip = trip()[0]
         assert s_trip.phase == ControllerStatus.PHASE_FAULT
         safe = [c for _, c in harness.snapshot(harness.commands)
-                if _ns(c.header.stamp) == stamp_last and (c.u_p, c.u_n) == (0.0, 0.0)]
+                if stamp_ns(c.header.stamp) == stamp_last and (c.u_p, c.u_n) == (0.0, 0.0)]
         assert len(safe) == 1  # once per trip
         delay = t_trip - t_last
         assert delay > STATE_TIMEOUT  # never before the timeout (the status left after the deadline)
         # Law outputs again after the stop, the first of them in the reaching phase.
         def after():
-            return [s for _, s in harness.snapshot(harness.statuses) if _ns(s.header.stamp) > stamp_last]
+            return [s for _, s in harness.snapshot(harness.statuses) if stamp_ns(s.header.stamp) > stamp_last]
         _wait(lambda: sum(s.fault == ControllerStatus.FAULT_NONE for s in after()) > 100, ANSWER_TIMEOUT,
               "100 law outputs after the stop")
         assert next(s for s in after() if s.fault == ControllerStatus.FAULT_NONE).phase == PHASE_REACHING
@@ -566,19 +558,11 @@ def test_foreign_command_publisher_is_reported(harness, start):
 
 
 # -- recovery, in-process ------------------------------------------------------------------------
-class _Capture:
-    def __init__(self):
-        self.messages = []
-
-    def publish(self, msg):
-        self.messages.append(copy.deepcopy(msg))  # the node reuses its message objects
-
-
 def _moving_state(sample, stamp_ns, k):
     """A carriage accelerating at 2 m/s^2: a velocity difference across a gap is not 0."""
     m = ActuatorState(sample=sample, position=-0.1 + 1e-6 * k * k, velocity=2e-3 * k,
                       pressure_p=3e5, pressure_n=2.8e5)
-    return _stamp(m, stamp_ns)
+    return stamped(m, stamp_ns)
 
 
 @pytest.mark.parametrize("fault", ["watchdog", "nan", "backwards"])
@@ -587,9 +571,9 @@ def test_recovery_forgets_the_samples_before_the_fault(harness, fault):
 
     node = Node(parameter_overrides=[Parameter("state_timeout", value=0.002)])
     try:
-        node.command_pub, node.status_pub = commands, statuses = _Capture(), _Capture()
+        node.command_pub, node.status_pub = commands, statuses = Capture(), Capture()
         origin = 7_000_000_000
-        refs = {k: _stamp(Reference(sample=k, **REF), origin + k * T_NS) for k in range(120)}
+        refs = {k: stamped(Reference(sample=k, **REF), origin + k * T_NS) for k in range(120)}
         for ref in refs.values():
             node._on_reference(ref)
         for k in range(20):
@@ -599,7 +583,7 @@ def test_recovery_forgets_the_samples_before_the_fault(harness, fault):
             node._watchdog()
             gap, sample0 = 40, 60  # the stream resumes 40 samples later
         elif fault == "nan":
-            node._on_state(_stamp(ActuatorState(sample=20, position=math.nan, pressure_p=3e5, pressure_n=2.8e5),
+            node._on_state(stamped(ActuatorState(sample=20, position=math.nan, pressure_p=3e5, pressure_n=2.8e5),
                                   origin + 20 * T_NS))
             gap, sample0 = 40, 60
         else:

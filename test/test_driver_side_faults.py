@@ -26,6 +26,7 @@ import time
 import numpy as np
 import pytest
 
+from messages import stamp_ns
 from test_hardware_driver import (  # noqa: F401 - node: the in-process node fixture
     BIN, RT_NODE, RT_PRIORITY, START_TIMEOUT, Proc, driver_args, driver_summary, fake_daq_args,
     free_udp_ports, node, stop_all,
@@ -66,10 +67,6 @@ def _spin_until(executor, predicate, timeout, what=''):
     while not predicate():
         assert time.monotonic() < deadline, f'timed out after {timeout} s waiting for {what}'
         executor.spin_once(timeout_sec=0.01)
-
-
-def _stamp(msg):
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def _is_error(level):
@@ -266,14 +263,14 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     assert any('safe state' not in st.message for st in later), [(st.level, st.message) for st in later]
 
     # Tracking after the restart, gated on the machine having held 1 kHz then.
-    reference = {_stamp(r): r.position for r in data['/reference']}
+    reference = {stamp_ns(r.header.stamp): r.position for r in data['/reference']}
     start = law_from + round(RECOVERY / T)
     tail = [g for g in truth if g.sample >= start]
     if len(tail) * T < MIN_TAIL:
         pytest.skip(f'the restarted controller got its references {(law_from - first) * T:.1f} s after its first '
                     f'answer: {len(tail) * T:.2f} s of run left after its recovery, tracking not judged')
     answered = len({c.sample for c in commands if c.sample >= start}) / max(len(tail), 1)
-    errors = [abs(g.position - reference[_stamp(g)]) for g in tail if _stamp(g) in reference]
+    errors = [abs(g.position - reference[stamp_ns(g.header.stamp)]) for g in tail if stamp_ns(g.header.stamp) in reference]
     assert len(errors) > 0.9 * len(tail)
     error = max(errors)
     print(f'after the restart: {100 * answered:.0f} % of the periods answered, max |error| '

@@ -14,7 +14,6 @@ The test process joins the ROS graph on the domain ``conftest.py`` chose.
 
 from __future__ import annotations
 
-import copy
 import importlib
 import itertools
 import math
@@ -34,6 +33,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from hosm_ros.core.errors import ParameterError  # noqa: E402
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
+from messages import Capture  # noqa: E402
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parent.parent
@@ -293,14 +293,6 @@ def test_declare_converts_and_refuses(graph):
 
 
 # -- the controller's callbacks, in-process ------------------------------------------------
-class _Capture:
-    def __init__(self):
-        self.messages = []
-
-    def publish(self, msg):
-        self.messages.append(copy.deepcopy(msg))  # the nodes reuse their message objects
-
-
 def _state(sample, stamp_ns, position=-0.125, velocity=0.0, p_p=2.85e5, p_n=2.6e5):
     from hosm_ros_msgs.msg import ActuatorState
 
@@ -329,7 +321,7 @@ def controller(graph):
 
 
 def _captured(node):
-    node.command_pub, node.status_pub = _Capture(), _Capture()
+    node.command_pub, node.status_pub = Capture(), Capture()
     return node.command_pub.messages, node.status_pub.messages
 
 
@@ -389,7 +381,7 @@ def test_reference_lockstep_samples(graph):
 
     node = ReferenceNode(parameter_overrides=[Parameter("use_sim_time", value=True)])
     try:
-        capture = node.reference_pub = _Capture()
+        capture = node.reference_pub = Capture()
         node._next = 0
         node._publish_until(0)
         assert [m.sample for m in capture.messages] == list(range(51))  # 50 ms ahead at 1 ms
@@ -407,7 +399,7 @@ def test_reference_lockstep_samples(graph):
         node.destroy_node()
 
 
-class _CountingCapture(_Capture):
+class _CountingCapture(Capture):
     """A publisher stand-in whose subscription count the test sets."""
 
     subscriptions = 0
