@@ -30,6 +30,7 @@ Examples
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
@@ -49,7 +50,8 @@ from rclpy.parameter import Parameter
 
 from .core.errors import ParameterError
 
-__all__ = ["ParamSpec", "declare", "format_values", "unknown_overrides", "READ_ONLY_REASON"]
+__all__ = ["ParamSpec", "declare", "exit_on_help", "format_values", "help_text", "unknown_overrides",
+           "READ_ONLY_REASON"]
 
 READ_ONLY_REASON = "read-only while running"
 
@@ -272,3 +274,34 @@ def format_values(values: dict[str, Any], specs: Iterable[ParamSpec]) -> str:
         unit = units.get(name, "")
         parts.append(f"{name}={value!r}" + (f" {unit}" if unit else ""))
     return ", ".join(parts)
+
+
+def help_text(name: str, doc: str, specs: Iterable[ParamSpec]) -> str:
+    """What ``NAME --help`` prints: usage, the module docstring's first line, and every
+    parameter with its type, default, unit, range and sentence."""
+    summary = (doc or "").strip().split("\n", 1)[0].replace("``", "")
+    lines = [f"usage: {name} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]",
+             "", summary, "",
+             "parameters (-p NAME:=VALUE at start; those marked 'run time' also by set_parameters):"]
+    for spec in specs:
+        default = repr(spec.default) if spec.type is str else f"{spec.default:g}" if spec.type is float else spec.default
+        unit = f" {spec.unit}" if spec.unit else ""
+        limits = spec.min is not None or spec.max is not None or spec.choices is not None
+        allowed = f", {spec.allowed()}" if limits else ""
+        extra = ", run time" if spec.dynamic else ""
+        lines.append(f"  {spec.name} ({_TYPE_NAMES[spec.type]}): default {default}{unit}{allowed}{extra}")
+        lines.append(f"      {spec.description}")
+    return "\n".join(lines)
+
+
+def exit_on_help(name: str, doc: str, specs: Iterable[ParamSpec], argv: Sequence[str] | None = None) -> None:
+    """``-h`` or ``--help`` before any ``--ros-args``: print :func:`help_text` and exit 0
+    (rclpy would ignore the flag and start the node)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    own = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
+    if "-h" in own or "--help" in own:
+        try:
+            print(help_text(name, doc, specs))
+        except BrokenPipeError:  # | head: the reader has gone
+            pass
+        sys.exit(0)

@@ -364,6 +364,23 @@ def test_bad_parameters_exit_2_naming_them(original, tmp_path, params, name):
     assert re.search(rf'invalid parameter {name}: ', result.stderr), result.stderr
 
 
+def test_valve_commands_are_played_only_when_named(node, original):
+    # A driver listening on /actuator/command would apply the recorded run's voltages: by
+    # default the player leaves that topic out (and says so); named in topics, it plays it.
+    args = ['-p', 'wait_for_subscribers:=1', '-p', 'wait_timeout:=0.5']
+    default = subprocess.run([*PLAYER, '--ros-args', '-p', f'bag:={original}', *args],
+                             env=dict(os.environ), capture_output=True, text=True, timeout=60)
+    log = default.stdout + default.stderr
+    assert 'not played: /actuator/command (hosm_ros_msgs/msg/ValveCommand' in log, log
+    played = {line.split(': ')[1] for line in log.splitlines() if ' messages (' in line}
+    assert played == {'/actuator/state', '/reference', '/controller/status', '/plant/truth'}, log
+    named = subprocess.run([*PLAYER, '--ros-args', '-p', f'bag:={original}', *args,
+                            '-p', 'topics:=[/actuator/command]'],
+                           env=dict(os.environ), capture_output=True, text=True, timeout=60)
+    log = named.stdout + named.stderr
+    assert 'not played' not in log and '/actuator/command: hosm_ros_msgs/msg/ValveCommand' in log, log
+
+
 def test_no_subscriber_within_the_timeout_exits_1(original):
     result = subprocess.run([*PLAYER, '--ros-args', '-p', f'bag:={original}', '-p', 'wait_for_subscribers:=3',
                              '-p', 'wait_timeout:=0.5', '-p', 'topics:=[/plant/truth]'],

@@ -222,6 +222,17 @@ def test_bad_parameter_exits_2_naming_it(name, param, culprit, ros_env, tmp_path
     assert "Traceback" not in text
 
 
+@pytest.mark.parametrize("name", ["controller", "bag_recorder", "bag_player"])
+def test_a_command_line_rcl_cannot_parse_exits_2(name, ros_env, tmp_path):
+    # "-p alpha:=" (no value): rcl refuses it in rclpy.init, before any node exists.
+    proc, out = _start(name, "alpha:=", env=ros_env, tmp_path=tmp_path)
+    rc = proc.wait(timeout=GRAPH_TIMEOUT)
+    text = out.read_text()
+    assert rc == 2, text
+    assert f"[{name}]: invalid arguments:" in text and "'-p alpha:='" in text, text
+    assert "Traceback" not in text
+
+
 def test_paper_table_forced_starts(graph, ros_env, tmp_path):
     unique = _unique("controller")
     proc, out = _start("controller", "gains_file:=gains_paper.csv", "force_table:=true", env=ros_env,
@@ -240,6 +251,22 @@ NODE_MODULES = ["plant_simulator", "controller", "reference", "hardware_driver",
 
 def _specs(name):
     return importlib.import_module(f"hosm_ros.nodes.{name}").SPECS
+
+
+@pytest.mark.parametrize("name", NODE_MODULES + ["bag_player"])
+def test_help_lists_every_parameter_without_starting_the_node(name, ros_env):
+    # rclpy ignores --help and would start the node (a simulator would wait for its graph).
+    proc = subprocess.run([str(BIN / name), "--help"], env=ros_env, capture_output=True, text=True,
+                          timeout=GRAPH_TIMEOUT, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"usage: {name} [--ros-args") and proc.stderr == "", proc.stderr
+    listed = [line.split(" (", 1)[0].strip() for line in proc.stdout.splitlines() if line.startswith("  ") and
+              not line.startswith("      ")]
+    assert listed == [spec.name for spec in _specs(name)]
+    for spec in _specs(name):
+        if spec.unit:
+            assert f"  {spec.name} ({'float' if spec.type is float else 'integer'}): default " in proc.stdout
+            assert f"{spec.unit}" in proc.stdout.split(f"  {spec.name} (", 1)[1].split("\n", 1)[0], spec.name
 
 
 @pytest.mark.parametrize("name", NODE_MODULES)

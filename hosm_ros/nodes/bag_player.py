@@ -60,7 +60,9 @@ Lock-step replay
     at rate 0.5 on the busy 2-core machine).
 
 Topics and names
-    ``topics`` (default: all) picks topics of the bag; ``remap``, a list of
+    ``topics`` (default: all but the valve commands) picks topics of the bag: a
+    ``hosm_ros_msgs/msg/ValveCommand`` topic is played only when named there, since
+    a driver listening would apply a recorded run's voltages to the valves; ``remap``, a list of
     ``from:=to``, publishes bag topic ``from`` as ``to`` (on top of it, the usual
     ``--ros-args -r`` rules apply to the published names).
 
@@ -106,10 +108,11 @@ from hosm_ros.bag.schema import has_header_and_sample
 from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import note_signals, try_shutdown
-from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+from hosm_ros.nodes.spinning import init_rclpy, note_signals, try_shutdown
+from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
+VALVE_COMMAND_TYPE = "hosm_ros_msgs/msg/ValveCommand"  # played only when named in topics
 DEFAULT_DEPTH = 10  # keep last, for a topic recorded without QoS metadata
 UNKNOWN_DEPTH = 100  # keep last, when the recorded depth is unknown (a remote publisher):
 # a 1 kHz topic published in bursts (the /reference look-ahead, 50 samples) fits
@@ -132,7 +135,8 @@ SPECS = [
               min=1e-3, max=1000.0, read_only=True),
     ParamSpec("start_offset", float, 0.0, "s", "start this long after the bag's first message",
               min=0.0, max=1e9, read_only=True),
-    ParamSpec("topics", list, [], "", "topics of the bag to play (empty: all)", read_only=True),
+    ParamSpec("topics", list, [], "", "topics of the bag to play (empty: all but the valve commands, "
+              f"{VALVE_COMMAND_TYPE}, which a listening driver would apply)", read_only=True),
     ParamSpec("remap", list, [], "", "'from:=to' entries: publish bag topic 'from' as 'to'",
               read_only=True),
     ParamSpec("loop", bool, False, "", "play again from the start offset at the end, until stopped",
@@ -299,7 +303,7 @@ class BagPlayer(Node):
         if self.t0 > self.bag_end:
             raise ParameterError("start_offset", f"{v['start_offset']:g} s is past the bag's end "
                                                  f"({(self.bag_end - self.bag_start) / _NS:.3f} s)")
-        chosen = list(v["topics"]) or sorted(topics)
+        chosen = list(v["topics"]) or sorted(t for t, info in topics.items() if info.type != VALVE_COMMAND_TYPE)
         unknown = [t for t in chosen if t not in topics]
         if unknown:
             raise ParameterError("topics", f"not in the bag: {', '.join(unknown)} "
@@ -309,6 +313,10 @@ class BagPlayer(Node):
         remap = parse_remap(v["remap"], set(topics))
         log = self.get_logger()
         log.info(f"parameters: {format_values(v, SPECS)}")
+        held_back = [t for t, info in sorted(topics.items()) if info.type == VALVE_COMMAND_TYPE and t not in chosen]
+        if held_back and not v["topics"]:
+            log.info(f"not played: {', '.join(held_back)} ({VALVE_COMMAND_TYPE}: a driver listening would apply "
+                     "the recorded voltages; name it in topics to play it)")
         for name in unknown_overrides(self, SPECS):
             log.warning(f"parameter '{name}' is not a parameter of {NODE_NAME}; ignored")
         if self.publish_clock and CLOCK_TOPIC in chosen and remap.get(CLOCK_TOPIC, CLOCK_TOPIC) == CLOCK_TOPIC:
@@ -571,8 +579,10 @@ class BagPlayer(Node):
 
 
 def main(args=None):
+    exit_on_help(NODE_NAME, __doc__, SPECS)
     _received = note_signals()  # before rclpy.init, so its handlers chain to these
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
+    if init_rclpy(NODE_NAME, args, signal_handler_options=SignalHandlerOptions.ALL):
+        return 2
     logger = rclpy.logging.get_logger(NODE_NAME)
     node = None
     status = 0

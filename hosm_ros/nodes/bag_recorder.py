@@ -118,8 +118,8 @@ from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import ERROR, OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import note_signals
-from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+from hosm_ros.nodes.spinning import init_rclpy, note_signals
+from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_recorder"
 GRAPH_PERIOD = 0.5  # s, steady clock: graph poll for the topics not subscribed yet
@@ -596,12 +596,14 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
 
 
 def main(args=None):
+    exit_on_help(NODE_NAME, __doc__, SPECS)
     # SIGINT and SIGTERM are only noted (rclpy installs no handler of its own): the loop
     # then stops, the file is closed while the node and the middleware still run, and
     # only then is the node destroyed. A middleware slow to let go of the node (after a
     # crashed peer, say) can no longer keep a recording from being completed.
     _received = note_signals()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    if init_rclpy(NODE_NAME, args, signal_handler_options=SignalHandlerOptions.NO):
+        return 2
     logger = rclpy.logging.get_logger(NODE_NAME)
     node = None
     status = 0

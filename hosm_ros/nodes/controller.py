@@ -105,7 +105,7 @@ from hosm_ros.nodes.spinning import (
     run_node,
 )
 from hosm_ros.paths import config_file
-from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "controller"
 MODES = {"siso": ControllerStatus.MODE_SISO, "mimo": ControllerStatus.MODE_MIMO}
@@ -582,6 +582,7 @@ class Controller(LifecycleNode):
 
 
 def main(args=None):
+    exit_on_help(NODE_NAME, __doc__, SPECS)
     sys.exit(run_node(NODE_NAME, Controller, {HosmError: 2}, args))  # HosmError: a bad gain table
 
 

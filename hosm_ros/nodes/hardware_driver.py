@@ -110,7 +110,7 @@ from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_labe
 from hosm_ros.nodes.spinning import (HotSubscriptions, LoopLogger, format_percentiles, freeze_startup_objects,
                                      apply_realtime_priority, run_node, set_stamp)
 from hosm_ros.paths import config_file
-from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "hardware_driver"
 POLL_MAX = 0.05  # s, longest wait of the sample loop on the board (how soon it sees a stop)
@@ -550,6 +550,7 @@ class HardwareDriver(LifecycleNode):
 
 
 def main(args=None):
+    exit_on_help(NODE_NAME, __doc__, SPECS)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     sys.exit(run_node(NODE_NAME, HardwareDriver, args=args))
 

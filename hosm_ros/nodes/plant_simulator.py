@@ -92,7 +92,7 @@ from hosm_ros.drivers.safety import APPLIED, SAFE_COMMAND, CommandWatchdog, comm
 from hosm_ros.drivers.timed_plant import TimedPlant
 from hosm_ros.nodes.spinning import (SPIN_TIME, HotSubscriptions, LoopLogger, format_percentiles,
                                      freeze_startup_objects, apply_realtime_priority, run_node, set_stamp)
-from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "plant_simulator"
 TIMINGS = ("lockstep", "realtime")
@@ -523,6 +523,7 @@ class PlantSimulator(Node):
 
 
 def main(args=None):
+    exit_on_help(NODE_NAME, __doc__, SPECS)
     sys.exit(run_node(NODE_NAME, PlantSimulator, {GraphTimeout: 1}, args))
 
 

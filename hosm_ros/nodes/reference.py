@@ -57,7 +57,7 @@ from hosm_ros.core.errors import ParameterError
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
 from hosm_ros.diagnostics import OK, WARN, Diagnostics, Report, Window
 from hosm_ros.nodes.spinning import HotSubscriptions, run_node
-from hosm_ros.ros_params import ParamSpec, declare, format_values, unknown_overrides
+from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "reference"
 # s, real time: the loop publishes the look-ahead this often, in bursts of 5 at 1 kHz. The
@@ -275,6 +275,7 @@ class ReferenceNode(Node):
 
 
 def main(args=None):
+    exit_on_help(NODE_NAME, __doc__, SPECS)
     sys.exit(run_node(NODE_NAME, ReferenceNode, args=args))
 
 

@@ -32,6 +32,7 @@ import gc
 import math
 import os
 import signal
+import sys
 import time
 
 import rclpy
@@ -43,7 +44,7 @@ from rclpy.subscription import Subscription
 
 from hosm_ros.diagnostics import percentile
 
-__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority",
+__all__ = ["HotSubscriptions", "LoopLogger", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime_priority", "init_rclpy",
            "format_percentiles", "freeze_startup_objects", "note_signals", "run_node", "set_realtime_priority",
            "set_stamp", "try_shutdown"]
 
@@ -296,6 +297,17 @@ def note_signals() -> list[str]:
     return received
 
 
+def init_rclpy(name: str, args=None, **options) -> int:
+    """``rclpy.init``; 0, or 2 with the reason on stderr when rcl refuses the command line
+    (``-p alpha:=`` with no value, an unknown ``--ros-args`` flag): bad input, not a crash."""
+    try:
+        rclpy.init(args=args, **options)
+    except _rclpy.RCLError as exc:
+        print(f"[ERROR] [{name}]: invalid arguments: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     """The ``main()`` of a loop node: build it, run it until a signal, return the exit status.
 
@@ -307,13 +319,14 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     Exit status: 0 after SIGINT/SIGTERM (the normal way to stop a node; Jazzy
     raises KeyboardInterrupt or ExternalShutdownException) or the end of the run;
     2 for a :class:`~hosm_ros.core.errors.ParameterError` ("invalid parameter
-    ...", naming it); ``errors[type]`` for the error types given (their text
+    ...", naming it) or a command line rcl cannot parse; ``errors[type]`` for the error types given (their text
     logged).
     """
     from hosm_ros.core.errors import ParameterError  # the core stays import-light
 
     codes = {ParameterError: 2, **(errors or {})}
-    rclpy.init(args=args)
+    if init_rclpy(name, args):
+        return 2
     logger = rclpy.logging.get_logger(name)
     node = None
     status = 0
