@@ -9,7 +9,10 @@ Metrics
     :func:`hosm_ros.core.closedloop.simulate`: the pressure error only in MIMO, the
     limits checked on the chamber-N pressure of the ground truth when it was recorded
     (else the measured one), the air drawn from the supply from ``/plant/truth``.
-    A bag made from a ``simulate`` run gives its numbers exactly.
+    Every state sample counts, answered or not: one without a recorded command is
+    taken with the command in force, the one before (``hold_commands``), so that the
+    periods a loop missed, often its worst, are in the tracking error (with a
+    warning). A bag made from a ``simulate`` run gives its numbers exactly.
     Times are the state stamps relative to the first sample.
 
 Loop health (:class:`LoopHealth`), from the raw records (MCAP ``log_time`` = receive
@@ -685,12 +688,15 @@ def analyze_bag(path: str | os.PathLike, progress: Progress | None = None) -> Ba
                                   lambda f: progress(SCAN_SHARE + (1 - SCAN_SHARE) * f, "decoding"))
     try:
         with watcher if watcher is not None else contextlib.nullcontext():
-            signals = signals_from_bag(p, recover=not complete)
+            signals = signals_from_bag(p, recover=not complete, hold_commands=True)
             statuses = _decode_all(scan, raw.get(STATUS_TOPIC), STATUS_TOPIC)
     except Exception as exc:  # the reader's errors vary (mcap, decoder, struct): name the file
         raise BagFileError(f"{p}: cannot be decoded ({type(exc).__name__}: {exc})") from exc
-    if "t" not in signals or not len(signals["t"]):
+    if "t" not in signals or not np.any(signals.get("answered", [])):
         raise BagFileError(f"{p}: no state sample has a command answering it; nothing to analyse")
+    if signals["missing_commands"]:
+        warnings.append(f"{signals['missing_commands']} state sample(s) without a recorded command: "
+                        "each taken with the command in force (the one before, which the valves held)")
     for key, label in (("missing_reference", "/reference"), ("missing_status", "/controller/status"),
                        ("missing_truth", "/plant/truth")):
         if signals.get(key):

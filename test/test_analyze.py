@@ -301,7 +301,9 @@ def test_loop_health_counts_gaps_misses_and_latency(tmp_path):
     assert loop.driver_answered_in_period == pytest.approx((95 - 5) / 97)
     assert (loop.driver_late, loop.driver_watchdog_trips) == (5, 2)
     assert loop.clock == 'system' and loop.period_s == pytest.approx(1e-3)
-    assert a.metrics.samples == 95  # states without a command are not samples of the loop
+    # Every state counts in the metrics, the two without a command with the one before it.
+    assert a.metrics.samples == 97
+    assert any(w.startswith("2 state sample(s) without a recorded command") for w in a.warnings), a.warnings
     assert a.recording['stop'] == 'SIGINT'
 
 

@@ -475,6 +475,27 @@ def test_signals_align_by_sample_and_stamp(tmp_path):
     assert set(lengths.values()) == {len(kept)}
 
 
+def test_signals_hold_the_command_in_force_where_none_answers(tmp_path):
+    # Commands 10 and 11 missing: with hold_commands every state stays, those two with
+    # command 9's voltages (what the driver held), flagged unanswered.
+    path = tmp_path / 'run.mcap'
+    sent = synthetic_run(path)
+    s = signals_from_bag(path, hold_commands=True)
+    assert s['sample'].tolist() == list(range(100)) and s['missing_commands'] == 2
+    assert s['answered'].tolist() == [k not in (10, 11) for k in range(100)]
+    in_force = [sent['/actuator/command'][9 if k in (10, 11) else k] for k in range(100)]
+    assert s['u_p'].tolist() == [m.u_p for m in in_force] and s['u_n'].tolist() == [m.u_n for m in in_force]
+    assert s['position'].tolist() == [sent['/actuator/state'][k].position for k in range(100)]
+    assert s['missing_status'] == 1  # of the answered samples, as without hold_commands
+    lengths = {k: len(v) for k, v in s.items() if isinstance(v, np.ndarray)}
+    assert set(lengths.values()) == {100}
+    # No command before the first one: 0 V, the driver's start-up command.
+    first = tmp_path / 'late_start.mcap'
+    synthetic_run(first, n=10, skip_commands=(0, 1))
+    s = signals_from_bag(first, hold_commands=True)
+    assert s['u_p'][:2].tolist() == [0.0, 0.0] and s['answered'].tolist() == [False, False] + [True] * 8
+
+
 def test_signals_reference_is_the_nearest_within_half_a_period(tmp_path):
     path = tmp_path / 'late.mcap'
     sent = synthetic_run(path, n=20, skip_commands=(), skip_reference=(), skip_status=(),

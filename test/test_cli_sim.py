@@ -53,7 +53,9 @@ def test_seeds_summarize_the_single_runs(capsys):
     assert out["mean"]["samples"] == alone[0]["samples"] and out["mean"]["within_limits"] is True
 
 
-@pytest.mark.parametrize("argv,name", [(["--mass", "-1"], "mass_factor"), (["--friction", "0"], "dry_friction_factor"),
+@pytest.mark.parametrize("argv,name", [(["--mass", "-1"], "--mass: must be > 0 kg, got -1"),
+                                       (["--friction", "0"], "--friction: must be > 0"),
+                                       (["--seed", "-1"], "--seed: must be in [0, 2147483647], got -1"),
                                        (["--alpha", "-5"], "alpha")])
 def test_bad_parameter_exits_2_naming_it(argv, name):
     proc = subprocess.run([sys.executable, "-m", "hosm_ros.cli.sim", *argv, "--duration", "0.1"],

@@ -256,3 +256,12 @@ def test_monitor_says_when_nothing_is_heard():
     assert result.returncode == 1
     assert result.stdout.strip() == "(no status heard)"
     assert f"no /diagnostics heard in 1 s (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})" in result.stderr
+
+
+@pytest.mark.parametrize("argv", [["--json"], ["--wait", "1"], ["--wait=1", "--json"]])
+def test_monitor_options_of_once_need_once(argv):
+    # The live view would ignore them and run until Ctrl-C: a usage error instead.
+    result = subprocess.run([sys.executable, "-m", "hosm_ros.cli.diagnostics", *argv],
+                            capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert result.returncode == 2
+    assert "only with --once" in result.stderr

@@ -582,6 +582,21 @@ def test_cli_writes_a_loadable_file(tmp_path):
     assert table.epsilon == 0.04 and table.tau.size == 61
 
 
+def test_cli_preset_writes_where_the_controller_looks(tmp_path, monkeypatch):
+    # --preset without --out: hosm_ros' config/ (here a stand-in), whatever the working
+    # directory; an unwritable --out names the path.
+    config, elsewhere = tmp_path / "config", tmp_path / "elsewhere"
+    config.mkdir(), elsewhere.mkdir()
+    monkeypatch.setattr(cli, "config_dir", lambda: config)
+    monkeypatch.chdir(elsewhere)
+    status, out, err = _run_cli(["--preset", "default", "--step", "1e-3"])
+    assert status == 0, err
+    assert f"wrote {config / 'gains_default.csv'}" in out and list(elsewhere.iterdir()) == []
+    assert load_gain_table(config / "gains_default.csv").tau.size == 71
+    status, out, err = _run_cli(["--preset", "default", "--step", "1e-3", "--out", str(tmp_path / "no" / "g.csv")])
+    assert status == 2 and f"cannot write the table to {tmp_path / 'no' / 'g.csv'}" in err, err
+
+
 def test_cli_refuses_unholdable_table_unless_forced(tmp_path):
     path = tmp_path / "p.csv"
     status, out, err = _run_cli(["--preset", "paper", "--step", "1e-3", "--out", str(path)])

@@ -352,14 +352,18 @@ def _column(messages: list, idx: np.ndarray, getter, dtype=float, missing=np.nan
 
 def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
                      command_topic: str = COMMAND_TOPIC,
-                     status_topic: str = STATUS_TOPIC) -> dict[str, Any]:
+                     status_topic: str = STATUS_TOPIC,
+                     hold_commands: bool = False) -> dict[str, Any]:
     """Per-sample signals of a recorded run, aligned on the state's ``sample`` counter.
 
     One entry per ``/actuator/state`` sample that has an ``/actuator/command``
     answering it (same ``sample``), sorted by sample; a sample seen twice counts once.
-    ``command_topic`` and ``status_topic`` name other topics of those types (a
-    controller replayed with remapped outputs, e.g. ``/replay/command``); the keys
-    below are the same.
+    With ``hold_commands``, one per state sample: a sample no command answers gets the
+    command in force at it, the last one before it, as the driver holds it (0 V before
+    the first; a watchdog trip's 0 V is not in the bag), and ``answered`` (bool) says
+    which samples had their own. ``command_topic`` and ``status_topic`` name other
+    topics of those types (a controller replayed with remapped outputs, e.g.
+    ``/replay/command``); the keys below are the same.
 
     Returns
     -------
@@ -377,9 +381,10 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
         * ``air_consumed`` (kg), ``true_position`` (m), ``true_pressure_p``,
           ``true_pressure_n`` (Pa) from ``/plant/truth``;
 
-        and integer counts: ``missing_commands`` (state samples dropped for want of a
-        command), and ``missing_reference``, ``missing_status``, ``missing_truth``
-        (kept samples with NaN/default values). A topic absent from the file leaves its
+        and integer counts: ``missing_commands`` (state samples without a command:
+        dropped, or held with ``hold_commands``), and ``missing_reference``,
+        ``missing_status`` (of the answered samples), ``missing_truth`` (kept samples
+        with NaN/default values). A topic absent from the file leaves its
         keys (and its count) out; without ``/actuator/state`` only
         ``missing_commands`` = 0 is returned; without ``/actuator/command`` no sample
         is dropped.
@@ -405,8 +410,13 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
         cmd_idx = _lookup(cmd_samples, samples)
         keep = cmd_idx >= 0
         out["missing_commands"] = int(np.count_nonzero(~keep))
-        samples, cmd_idx = samples[keep], cmd_idx[keep]
-        states = [s for s, k in zip(states, keep) if k]
+        if hold_commands:
+            out["answered"] = keep
+            last = np.maximum.accumulate(np.where(keep, np.arange(keep.size), -1))  # last answered so far
+            cmd_idx = np.where(last >= 0, cmd_idx[np.maximum(last, 0)], -1)
+        else:
+            samples, cmd_idx = samples[keep], cmd_idx[keep]
+            states = [s for s, k in zip(states, keep) if k]
     else:
         out["missing_commands"] = 0
     state_idx = np.arange(len(states), dtype=np.int64)
@@ -434,8 +444,9 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
         out["missing_reference"] = int(np.count_nonzero(ref_idx < 0))
 
     if COMMAND_TOPIC in bag:
-        out["u_p"] = _column(commands, cmd_idx, lambda m: m.u_p)
-        out["u_n"] = _column(commands, cmd_idx, lambda m: m.u_n)
+        before_first = 0.0 if hold_commands else np.nan  # (never used without hold_commands)
+        out["u_p"] = _column(commands, cmd_idx, lambda m: m.u_p, missing=before_first)
+        out["u_n"] = _column(commands, cmd_idx, lambda m: m.u_n, missing=before_first)
 
     if STATUS_TOPIC in bag:
         st_samples, statuses = _first_by_sample(bag[STATUS_TOPIC])
@@ -444,7 +455,7 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
         out["surface"] = _column(statuses, st_idx, lambda m: m.surface)
         out["phase"] = _column(statuses, st_idx, lambda m: m.phase, np.int16, -1)
         out["sigma_2"] = _column(statuses, st_idx, lambda m: m.sigma_2)
-        out["missing_status"] = int(np.count_nonzero(st_idx < 0))
+        out["missing_status"] = int(np.count_nonzero((st_idx < 0) & out.get("answered", True)))  # answered ones
 
     if TRUTH_TOPIC in bag:
         tr_samples, truths = _first_by_sample(bag[TRUTH_TOPIC])

@@ -45,12 +45,11 @@ import numpy as np
 from ..analysis import PHASE_NAMES, BagAnalysis, CommandComparison, analyze_bag, compare_bags, export_csv
 from ..core.errors import HosmError
 from . import json_text
-from .sim import PAPER, format_table
+from .sim import LABEL_WIDTH, PAPER, format_table
 
 __all__ = ["ProgressBar", "build_parser", "format_comparison", "format_report", "main"]
 
 PROG = "hosm-analyze"
-LABEL_WIDTH = 26  # the label column of hosm_ros.cli.sim.format_table
 SETTINGS_LABEL_WIDTH = 40  # widest settings label ("plant_simulator.dry_friction_factor")
 SETTINGS_WIDTH = 28  # widest settings column; longer values are cut (full in --json)
 PROGRESS_DELAY = 1.0  # s: a bag read faster than this shows no bar
@@ -143,7 +142,7 @@ LOOP_ROWS = (
     ("compute_time_max_s", "compute time max", 1e3, "ms"),
     # Gaps the recorder saw in each topic's sample counter: any cause (a state the
     # controller did not answer leaves a gap in /actuator/command and /controller/status).
-    ("recorder_missed", "recorder: gaps (any)", 1.0, ""),
+    ("recorder_missed", "recorder: gaps, all topics", 1.0, ""),
     # What the middleware reported the recorder's own subscriptions lost.
     ("recorder_lost", "recorder: lost (QoS)", 1.0, ""),
     # The driver side's own count (its last /diagnostics report): when the valves got each

@@ -32,6 +32,7 @@ __all__ = ["main", "build_parser", "format_table"]
 
 PROG = "hosm-diagnostics"
 STALE_AFTER = 3.0  # s: three report periods
+WAIT = 2.5  # s, --once's default listening time
 LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 
 
@@ -39,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--once", action="store_true", help="listen --wait s, print one table and exit")
-    p.add_argument("--wait", type=float, default=2.5, metavar="S",
-                   help="--once: how long to listen, s (default 2.5: two report periods and a half)")
+    p.add_argument("--wait", type=float, default=None, metavar="S",
+                   help=f"--once: how long to listen, s (default {WAIT:g}: two report periods and a half)")
     p.add_argument("--json", action="store_true", help="--once: print JSON instead of the table")
     p.add_argument("--values", action="store_true", help="also print each status's key-value pairs")
     return p
@@ -66,9 +67,15 @@ def format_table(latest: dict, now: float, values: bool = False) -> str:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.wait <= 0:
-        build_parser().error(f"--wait must be > 0 s, got {args.wait:g}")
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    given = [flag for flag, on in (("--json", args.json), ("--wait", args.wait is not None)) if on]
+    if given and not args.once:
+        ap.error(f"{' and '.join(given)}: only with --once (the live view runs until Ctrl-C)")
+    if args.wait is None:
+        args.wait = WAIT
+    if not args.wait > 0:
+        ap.error(f"--wait must be > 0 s, got {args.wait:g}")
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray

@@ -9,7 +9,7 @@ refused (exit status 2) unless ``--force``.
 
 Examples::
 
-    hosm-gains --preset default                  # writes config/gains_default.csv
+    hosm-gains --preset default                  # writes gains_default.csv into hosm_ros' config/
     hosm-gains --preset paper --force --out config/gains_paper.csv
     hosm-gains --order 3 --q 1,1,7e-3 --tf 0.1 --eps 0.012 --print
 """
@@ -24,6 +24,7 @@ import numpy as np
 
 from hosm_ros.core import gains
 from hosm_ros.core.errors import ParameterError, check_positive, check_range
+from hosm_ros.paths import config_dir
 
 __all__ = ["main", "build_parser"]
 
@@ -62,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--preset", choices=sorted(gains.PRESETS),
                    help="start from a preset (other options override it); also names the default --out "
-                        "file config/gains_<preset>.csv. Without it, options override the 'default' preset "
+                        "file gains_<preset>.csv in hosm_ros' config/, where the controller finds it. Without it, options override the 'default' preset "
                         "and nothing is written unless --out or --print")
     p.add_argument("--order", type=int, help="sliding order r >= 2 (relative degree)")
     q = p.add_mutually_exclusive_group()
@@ -133,14 +134,17 @@ def main(argv=None) -> int:
             print(f"warning (--force): {warning}", file=sys.stderr)
         else:
             print(f"sampling_period {T * 1e3:g} ms: holdable", file=report)
-        out = args.out or (f"config/gains_{args.preset}.csv" if args.preset and not args.print_table else None)
+        out = args.out or (config_dir() / f"gains_{args.preset}.csv" if args.preset and not args.print_table else None)
         if args.print_table:
             print(f"# order: {table.order} Q: {gains.format_matrix(table.Q)} t_F: {table.t_F!r} "
                   f"epsilon: {table.epsilon!r} P_F: {gains.format_matrix(table.P_F)}")
             print("\n".join(" ".join(repr(v) for v in row.tolist())
                             for row in np.column_stack([table.tau, table.lambda_])))
         elif out:
-            gains.save_gain_table(table, out, rho)
+            try:
+                gains.save_gain_table(table, out, rho)
+            except OSError as exc:
+                raise OSError(f"cannot write the table to {out}: {exc.strerror or exc}") from None
             print(f"wrote {out}", file=report)
     except ParameterError as exc:
         print(f"hosm-gains: error: {exc}", file=sys.stderr)

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import argparse
 
+from ..core.errors import ParameterError
 from ..core.plant import PlantParams
 
-__all__ = ["add_plant_arguments", "plant_fields", "OPTION_OF_FIELD"]
+__all__ = ["add_plant_arguments", "plant_params"]
+
+SEED_MAX = 2**31 - 1  # the plant_simulator node's seed range, [0, SEED_MAX]
 
 # PlantParams field -> the option that sets it (for error messages naming the option).
-OPTION_OF_FIELD = {"mass_factor": "--mass", "dry_friction_factor": "--friction", "viscous_factor": "--viscous",
+_OPTION_OF_FIELD = {"mass_factor": "--mass", "dry_friction_factor": "--friction", "viscous_factor": "--viscous",
                    "phi_factor": "--phi", "psi_factor": "--psi", "valve_bandwidth": "--valve-bandwidth",
                    "seed": "--seed"}
 
@@ -33,8 +36,24 @@ def add_plant_arguments(ap: argparse.ArgumentParser) -> None:
                     help="Hz, second-order valve lag (0: none, the paper's model)")
 
 
-def plant_fields(args: argparse.Namespace) -> dict:
-    """The :class:`PlantParams` fields those options set."""
-    return {"mass_factor": args.mass / PlantParams.mass_nominal, "dry_friction_factor": args.friction,
-            "viscous_factor": args.viscous, "phi_factor": args.phi, "psi_factor": args.psi,
-            "noise": args.noise == "on", "seed": args.seed, "valve_bandwidth": args.valve_bandwidth}
+def plant_params(args: argparse.Namespace, options: dict[str, str] | None = None, **extra) -> PlantParams:
+    """The :class:`PlantParams` those options (and the fields ``extra``) give.
+
+    Raises
+    ------
+    ParameterError
+        Naming the option (``--mass``, not ``mass_factor``; ``options`` maps the fields
+        of ``extra`` to theirs), with the value as it was typed.
+    """
+    if not args.mass > 0:
+        raise ParameterError("--mass", f"must be > 0 kg, got {args.mass:g}")
+    if not 0 <= args.seed <= SEED_MAX:
+        raise ParameterError("--seed", f"must be in [0, {SEED_MAX}], got {args.seed}")
+    fields = {"mass_factor": args.mass / PlantParams.mass_nominal, "dry_friction_factor": args.friction,
+              "viscous_factor": args.viscous, "phi_factor": args.phi, "psi_factor": args.psi,
+              "noise": args.noise == "on", "seed": args.seed, "valve_bandwidth": args.valve_bandwidth}
+    try:
+        return PlantParams(**fields, **extra)
+    except ParameterError as exc:
+        option = {**_OPTION_OF_FIELD, **(options or {})}.get(exc.name, f"--{exc.name.replace('_', '-')}")
+        raise ParameterError(option, exc.message) from None

@@ -33,9 +33,10 @@ from ..core.plant import PlantParams
 from ..core.trajectory import Trajectory, TrajectoryParams
 from ..paths import config_file
 from . import json_text
-from .plant_options import add_plant_arguments, plant_fields
+from .plant_options import add_plant_arguments, plant_params
 
-__all__ = ["main", "build_parser", "setup_from_args", "format_table", "simulate_seeds", "seed_summary", "PAPER"]
+__all__ = ["main", "build_parser", "setup_from_args", "format_table", "simulate_seeds", "seed_summary", "PAPER",
+           "LABEL_WIDTH"]
 
 # The paper's bench figures (sections 4.2 and 5.2), for the side-by-side table.
 PAPER = {
@@ -48,6 +49,8 @@ PAPER = {
         "pressure_error_max_pa": 6e3,
     },
 }
+
+LABEL_WIDTH = 30  # characters of the label column (hosm-analyze's tables share it)
 
 ROWS = (
     ("max_error_m", "max |position error|", 1e3, "mm"),
@@ -90,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def setup_from_args(args: argparse.Namespace):
     """Plant, controller and trajectory parameters from parsed arguments."""
-    plant = PlantParams(**plant_fields(args))
+    plant = plant_params(args)
     ctrl = ControllerParams(mode=args.mode, acceleration_source=args.acceleration, force_table=args.force)
     for name, value in (("alpha", args.alpha), ("alpha_1", args.alpha1), ("alpha_2", args.alpha2)):
         if value is not None:
@@ -139,7 +142,7 @@ def format_table(columns: list[tuple[str, dict]], paper: dict | None = None) -> 
     """Metrics side by side: one column per run (name, metrics dict), plus the paper's."""
     heads = [name for name, _ in columns] + (["paper (bench)"] if paper is not None else [])
     width = max(14, *(len(h) + 2 for h in heads))
-    lines = ["{:<26}".format("") + "".join(f"{h:>{width}}" for h in heads)]
+    lines = [" " * LABEL_WIDTH + "".join(f"{h:>{width}}" for h in heads)]
     for key, label, scale, unit in ROWS:
         cells = []
         for _, m in columns:
@@ -148,9 +151,9 @@ def format_table(columns: list[tuple[str, dict]], paper: dict | None = None) -> 
         if paper is not None:
             v = paper.get(key)
             cells.append("-" if v is None else f"{v * scale:.3g}")
-        lines.append(f"{label + ' (' + unit + ')':<26}" + "".join(f"{c:>{width}}" for c in cells))
+        lines.append(f"{label + ' (' + unit + ')':<{LABEL_WIDTH}}" + "".join(f"{c:>{width}}" for c in cells))
     flags = ["yes" if m.get("within_limits") else "NO" for _, m in columns]
-    lines.append(f"{'within limits':<26}" + "".join(f"{c:>{width}}" for c in flags))
+    lines.append(f"{'within limits':<{LABEL_WIDTH}}" + "".join(f"{c:>{width}}" for c in flags))
     return "\n".join(lines)
 
 
@@ -185,10 +188,15 @@ def main(argv: list[str] | None = None) -> int:
         "psi": args.psi,
         "noise": args.noise,
         "seed": args.seed,
+        "valve_bandwidth_hz": args.valve_bandwidth,
         "command_delay": args.delay,
         "gains": args.gains,
         "epsilon_s": table.epsilon,
         "t_F_s": table.t_F,
+        "alpha": ctrl.alpha,
+        "alpha_1": ctrl.alpha_1,
+        "alpha_2": ctrl.alpha_2,
+        "acceleration_source": ctrl.acceleration_source,
     }
     if args.plot:
         from ..plotting import plot_run
@@ -201,9 +209,13 @@ def main(argv: list[str] | None = None) -> int:
         settings["seeds"] = list(range(args.seed, args.seed + args.seeds))
         print(json_text({**seed_summary(runs), "runs": runs, "settings": settings}))
     else:
+        gains = (f"alpha={ctrl.alpha:g} m/s^3" if args.mode == "siso" else
+                 f"alpha_1={ctrl.alpha_1:g} m/s^3, alpha_2={ctrl.alpha_2:g} Pa/s")
         print(
             f"hosm-sim: {args.mode.upper()}, {args.mass:g} kg, gains '{args.gains}' "
-            f"(t_F={table.t_F:g} s, epsilon={table.epsilon:g} s), noise {args.noise}, {seeds}"
+            f"(t_F={table.t_F:g} s, epsilon={table.epsilon:g} s), {gains}, acceleration {ctrl.acceleration_source}, "
+            f"noise {args.noise}, {seeds}"
+            + (f", valve lag {args.valve_bandwidth:g} Hz" if args.valve_bandwidth else "")
             + (f", each command applied {args.delay} period{'s' if args.delay > 1 else ''} late" if args.delay else "")
         )
         columns = ([("simulated", metrics)] if args.seeds == 1 else

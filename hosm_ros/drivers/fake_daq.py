@@ -65,7 +65,7 @@ from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.drivers.calibration import Calibration, load_calibration
 from hosm_ros.drivers.udp import DaqSocket, RawCommand, RawSample
-from hosm_ros.cli.plant_options import OPTION_OF_FIELD, add_plant_arguments, plant_fields
+from hosm_ros.cli.plant_options import add_plant_arguments, plant_params
 from hosm_ros.paths import config_file
 
 __all__ = ["main", "build_parser", "FakeDaq", "DaqStats", "set_realtime_priority"]
@@ -369,13 +369,8 @@ def _plant_params(args: argparse.Namespace) -> PlantParams:
         if not math.isfinite(value) or value < 0 or (option == "period" and value <= 0):
             raise ParameterError(f"--{option}", f"must be {'> 0' if option == 'period' else '>= 0'} s, "
                                                 f"got {value!r}")
-    try:
-        return PlantParams(**plant_fields(args), y0=args.y0, p_p0=args.p_p0, sampling_period=args.period,
-                           substeps=args.substeps)
-    except ParameterError as exc:
-        option = {**OPTION_OF_FIELD, "y0": "--y0", "p_p0": "--p-p0", "sampling_period": "--period",
-                  "substeps": "--substeps"}.get(exc.name, f"--{exc.name}")
-        raise ParameterError(option, exc.message) from None
+    return plant_params(args, {"y0": "--y0", "p_p0": "--p-p0", "sampling_period": "--period", "substeps": "--substeps"},
+                        y0=args.y0, p_p0=args.p_p0, sampling_period=args.period, substeps=args.substeps)
 
 
 def _format(summary: dict) -> str:
