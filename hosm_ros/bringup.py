@@ -209,6 +209,12 @@ class Bringup:
         if not self.params_file.is_file():
             raise ParameterError("--params", f"no such parameter file: {str(self.params_file)!r}")
         params = _load_params(self.params_file)
+        periods = {node: values["sampling_period"] for node, values in resolved_parameters(params, {}).items()
+                   if "sampling_period" in values}
+        if len(set(periods.values())) > 1:
+            raise ParameterError("sampling_period", f"differs between the nodes of {str(self.params_file)!r}: "
+                                 + ", ".join(f"{node} {T:g} s" for node, T in periods.items())
+                                 + "; the loop has one period")
         if args.duration is not None and not args.duration > 0:
             raise ParameterError("--duration", f"must be > 0 s, got {args.duration}")
         if not 0 <= args.rt_priority <= 98:

@@ -84,3 +84,13 @@ def test_sweep_runs_and_summarizes():
     summaries, rows = sweep.run_sweep(modes=("siso",), draws=2, corners=False, duration=0.5, jobs=1)
     assert len(rows) == 2 and summaries[0].runs == 2 and summaries[0].diverged == 0
     assert "monte carlo" in sweep.format_summary(summaries)
+
+
+def test_nothing_to_run_is_an_error_not_an_empty_table(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        sim.main(["--duration", "0"])
+    assert exit_.value.code == 2 and "--duration: must be > 0 s" in capsys.readouterr().err
+    assert sweep.main(["--draws", "0", "--no-corners"]) == 2
+    assert "no run to sweep" in capsys.readouterr().err
+    assert sweep.main(["--draws", "1", "--no-corners", "--duration", "-1"]) == 2
+    assert "--duration: must be > 0 s" in capsys.readouterr().err

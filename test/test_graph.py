@@ -168,6 +168,21 @@ def test_bringup_exits_with_the_failing_nodes_status(tmp_path, ros_env):
     assert info["complete"], info["status"]
 
 
+def test_bringup_refuses_two_sampling_periods(tmp_path, ros_env):
+    """One node's sampling_period changed in a copy of the parameter file: refused before
+    any node starts (the lock-step loop would wait 2 s for every other reference)."""
+    params = yaml.safe_load(config_file("hosm.yaml").read_text())
+    params["reference"]["ros__parameters"]["sampling_period"] = 0.002
+    bad = tmp_path / "two_periods.yaml"
+    bad.write_text(yaml.safe_dump(params))
+    proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "lockstep", "--duration", "1", "--params", str(bad),
+                           "--no-bag"], env=ros_env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "sampling_period: differs between the nodes" in proc.stderr and "reference 0.002 s" in proc.stderr, proc.stderr
+    assert "[controller]" not in proc.stderr  # no node was started
+
+
 def test_bringup_stops_cleanly_on_ctrl_c(tmp_path, ros_env):
     """SIGINT (Ctrl-C in the terminal) mid-run: the nodes stop, the bag is complete and
     says it was interrupted, and the exit status is 130, the shell's for SIGINT."""

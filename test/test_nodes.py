@@ -388,6 +388,28 @@ def test_controller_never_commands_nan(controller):
         assert all(math.isfinite(getattr(s, f)) for f in ("sigma", "surface", "u_p_unsaturated"))
 
 
+def test_controller_in_lockstep_does_not_wait_for_a_reference_that_cannot_come(graph):
+    # References every 2 ms, states every 1 ms (a reference with another sampling_period):
+    # the odd states have none, and later ones have arrived, so none will; they get the
+    # safe command at once instead of being deferred until the simulator gives up.
+    from hosm_ros.nodes.controller import Controller
+    from hosm_ros_msgs.msg import ControllerStatus
+
+    node = Controller(parameter_overrides=[Parameter("use_sim_time", value=True)])
+    try:
+        commands, statuses = _captured(node)
+        for k in range(3):
+            node._on_reference(_reference(k, k * 2_000_000))
+        for k in range(3):
+            node._on_state(_state(k, k * 1_000_000))
+        assert [c.sample for c in commands] == [0, 1, 2]
+        assert [s.fault for s in statuses] == [ControllerStatus.FAULT_NONE, ControllerStatus.FAULT_NO_REFERENCE,
+                                               ControllerStatus.FAULT_NONE]
+        assert node.counts["deferred"] == 0
+    finally:
+        node.destroy_node()
+
+
 def test_controller_defers_in_lockstep(graph):
     from hosm_ros.nodes.controller import Controller
 

@@ -162,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error(f"--seeds: must be at least 1, got {args.seeds}")
+    if args.duration is not None and not args.duration > 0:
+        ap.error(f"--duration: must be > 0 s, got {args.duration:g}")
     if args.seeds > 1 and args.plot:
         ap.error("--plot: draws one run; leave out --seeds")
     try:

@@ -163,7 +163,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print summaries and every run as JSON")
     args = ap.parse_args(argv)
     if args.draws < 0:
-        print("hosm-sweep: error: draws: must be >= 0", file=sys.stderr)
+        print("hosm-sweep: error: --draws: must be >= 0", file=sys.stderr)
+        return 2
+    if args.draws == 0 and args.no_corners:
+        print("hosm-sweep: error: --draws 0 with --no-corners: no run to sweep", file=sys.stderr)
+        return 2
+    if args.duration is not None and not args.duration > 0:
+        print(f"hosm-sweep: error: --duration: must be > 0 s, got {args.duration:g}", file=sys.stderr)
         return 2
     modes = ("siso", "mimo") if args.mode == "both" else (args.mode,)
     try:

@@ -411,10 +411,18 @@ class Controller(LifecycleNode):
             if not self.lockstep:
                 gap, sample = msg.sample - last - 1, msg.sample
                 self._warn("missed", lambda: f"missed {gap} state sample(s) before {sample}")
-        if self.lockstep and self._match(_ns(msg.header.stamp)) is None:
-            self._pending = msg  # answered when its reference arrives
-            self.counts["deferred"] += 1
-            return
+        stamp_ns = _ns(msg.header.stamp)
+        if self.lockstep and self._match(stamp_ns) is None:
+            if not (self._ref_stamps and self._ref_stamps[-1] > stamp_ns + self.period_ns // 2):
+                self._pending = msg  # answered when its reference arrives
+                self.counts["deferred"] += 1
+                return
+            # Later references came and none for this instant: none will (the reference
+            # publishes in order). Answered now (no reference: the safe command), not after
+            # the simulator's lock-step timeout.
+            period, sample = self.params.sampling_period, msg.sample
+            self._warn("reference_grid", lambda: f"no reference sample for state {sample}, later ones arrived: is "
+                       f"the reference's sampling_period this controller's, {period:g} s?")
         self._answer(msg, start)
 
     def _law_time(self, stamp_ns: int) -> float:
