@@ -432,6 +432,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tuned", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.realtime_runs < 0:
+        ap.error(f"--realtime-runs: must be >= 0, got {args.realtime_runs}")
+    if args.seeds < 1:
+        ap.error(f"--seeds: must be at least 1, got {args.seeds}")
     if args.pong:
         return _pong(args.tuned)
     core()

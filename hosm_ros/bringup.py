@@ -209,8 +209,14 @@ class Bringup:
         if not self.params_file.is_file():
             raise ParameterError("--params", f"no such parameter file: {str(self.params_file)!r}")
         params = _load_params(self.params_file)
-        periods = {node: values["sampling_period"] for node, values in resolved_parameters(params, {}).items()
-                   if "sampling_period" in values}
+        periods = {}
+        for node, values in resolved_parameters(params, {}).items():
+            if "sampling_period" in values:
+                try:
+                    periods[node] = float(values["sampling_period"])  # YAML reads 1e-3 as a string
+                except (TypeError, ValueError):
+                    raise ParameterError("sampling_period", f"{node} in {str(self.params_file)!r}: not a number, "
+                                                            f"{values['sampling_period']!r}") from None
         if len(set(periods.values())) > 1:
             raise ParameterError("sampling_period", f"differs between the nodes of {str(self.params_file)!r}: "
                                  + ", ".join(f"{node} {T:g} s" for node, T in periods.items())

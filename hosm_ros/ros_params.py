@@ -294,10 +294,11 @@ def help_text(name: str, doc: str, specs: Iterable[ParamSpec]) -> str:
     return "\n".join(lines)
 
 
-def exit_on_help(name: str, doc: str, specs: Iterable[ParamSpec], argv: Sequence[str] | None = None) -> None:
+def exit_on_help(name: str, doc: str, specs: Iterable[ParamSpec], args: Sequence[str] | None = None) -> None:
     """``-h`` or ``--help`` before any ``--ros-args``: print :func:`help_text` and exit 0
-    (rclpy would ignore the flag and start the node)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    (rclpy would ignore the flag and start the node). ``args`` as ``rclpy.init`` takes
+    them, the program first (None: ``sys.argv``)."""
+    argv = list(sys.argv if args is None else args)[1:]
     own = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
     if "-h" in own or "--help" in own:
         try:

@@ -478,15 +478,20 @@ def test_signals_align_by_sample_and_stamp(tmp_path):
 def test_signals_hold_the_command_in_force_where_none_answers(tmp_path):
     # Commands 10 and 11 missing: with hold_commands every state stays, those two with
     # command 9's voltages (what the driver held), flagged unanswered.
+    # Status 10 is missing too (the controller did not answer 10): not counted missing.
     path = tmp_path / 'run.mcap'
-    sent = synthetic_run(path)
+    sent = synthetic_run(path, skip_status=(10, 20))
     s = signals_from_bag(path, hold_commands=True)
     assert s['sample'].tolist() == list(range(100)) and s['missing_commands'] == 2
     assert s['answered'].tolist() == [k not in (10, 11) for k in range(100)]
     in_force = [sent['/actuator/command'][9 if k in (10, 11) else k] for k in range(100)]
     assert s['u_p'].tolist() == [m.u_p for m in in_force] and s['u_n'].tolist() == [m.u_n for m in in_force]
     assert s['position'].tolist() == [sent['/actuator/state'][k].position for k in range(100)]
-    assert s['missing_status'] == 1  # of the answered samples, as without hold_commands
+    assert s['missing_status'] == 1  # 20 only: of the answered samples, as without hold_commands
+    status = [sent['/controller/status'].get(9 if k in (10, 11) else k) for k in range(100)]
+    assert s['saturated'].tolist() == [False if m is None else m.saturated for m in status]
+    assert s['phase'].tolist() == [-1 if m is None else m.phase for m in status]
+    assert s['phase'][10] == s['phase'][9] != -1  # the held command's status
     lengths = {k: len(v) for k, v in s.items() if isinstance(v, np.ndarray)}
     assert set(lengths.values()) == {100}
     # No command before the first one: 0 V, the driver's start-up command.

@@ -126,10 +126,10 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
     assert m, text
     total, skipped, in_period, latency = int(m.group(1)), int(m.group(2)), float(m.group(3)), m.group(4)
     assert total == round(REALTIME_DURATION / T) + 1
-    s = bag_reader.signals_from_bag(bag)
+    s = bag_reader.signals_from_bag(bag, hold_commands=True)  # as hosm-analyze: every state counts
     assert np.all(np.isfinite(s["u_p"])) and np.all(np.abs(s["u_p"]) <= 10.0)
     assert np.all(np.isfinite(s["u_n"])) and np.all(np.abs(s["u_n"]) <= 10.0)
-    answered = len(s["sample"]) / total
+    answered = int(np.count_nonzero(s["answered"])) / total
     error = float(np.nanmax(np.abs(s["position"] - s["position_ref"])))
     figures = (f"real time: {skipped} of {total} samples skipped (overruns), {100 * answered:.1f} % answered "
                f"(recorded), {in_period:.1f} % in period, latency {latency}, max |error| {error * 1e3:.3f} mm"
@@ -142,7 +142,8 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
     assert answered >= REALTIME_ANSWERED, figures + "\n" + text
     if in_period < 100 * REALTIME_IN_PERIOD:
         # A command later than one period acts a period late; off-line the loop tolerates
-        # every command one or two periods late (hosm-sim --delay 2: 0.25 mm) and not three,
+        # every command one or two periods late (hosm-sim --seeds 16 --delay 2: 0.347 mm on
+        # average, 1.05 mm at worst) and not three,
         # and the stalls that make commands late here also trip the 5 ms watchdogs (0 V):
         # tracking then says more about the machine than about the nodes.
         pytest.skip("too few commands in period on this machine to judge tracking: " + figures)

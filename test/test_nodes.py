@@ -224,13 +224,12 @@ def test_bad_parameter_exits_2_naming_it(name, param, culprit, ros_env, tmp_path
 
 @pytest.mark.parametrize("name", ["controller", "bag_recorder", "bag_player"])
 def test_a_command_line_rcl_cannot_parse_exits_2(name, ros_env, tmp_path):
-    # "-p alpha:=" (no value): rcl refuses it in rclpy.init, before any node exists.
-    proc, out = _start(name, "alpha:=", env=ros_env, tmp_path=tmp_path)
-    rc = proc.wait(timeout=GRAPH_TIMEOUT)
-    text = out.read_text()
-    assert rc == 2, text
-    assert f"[{name}]: invalid arguments:" in text and "'-p alpha:='" in text, text
-    assert "Traceback" not in text
+    # "-p alpha:=" (no value), "--foo": rcl refuses them in rclpy.init, before any node exists.
+    for extra, said in ((["-p", "alpha:="], "invalid arguments: "), (["--foo"], "unknown ROS arguments: ['--foo']")):
+        proc = subprocess.run([str(BIN / name), "--ros-args", *extra], env=ros_env, capture_output=True, text=True,
+                              timeout=GRAPH_TIMEOUT, stdin=subprocess.DEVNULL)
+        assert proc.returncode == 2, proc.stderr
+        assert f"[{name}]: {said}" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_paper_table_forced_starts(graph, ros_env, tmp_path):
@@ -406,6 +405,12 @@ def test_controller_in_lockstep_does_not_wait_for_a_reference_that_cannot_come(g
         assert [s.fault for s in statuses] == [ControllerStatus.FAULT_NONE, ControllerStatus.FAULT_NO_REFERENCE,
                                                ControllerStatus.FAULT_NONE]
         assert node.counts["deferred"] == 0
+        # State 5 ms first (deferred: nothing later yet), then the 6 ms reference: answered then.
+        node._on_state(_state(3, 5_000_000))
+        assert node.counts["deferred"] == 1 and len(commands) == 3
+        node._on_reference(_reference(3, 6_000_000))
+        assert [c.sample for c in commands] == [0, 1, 2, 3]
+        assert statuses[-1].fault == ControllerStatus.FAULT_NO_REFERENCE
     finally:
         node.destroy_node()
 

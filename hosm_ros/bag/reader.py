@@ -360,8 +360,8 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
     answering it (same ``sample``), sorted by sample; a sample seen twice counts once.
     With ``hold_commands``, one per state sample: a sample no command answers gets the
     command in force at it, the last one before it, as the driver holds it (0 V before
-    the first; a watchdog trip's 0 V is not in the bag), and ``answered`` (bool) says
-    which samples had their own. ``command_topic`` and ``status_topic`` name other
+    the first; a watchdog trip's 0 V is not in the bag), with that command's status, and
+    ``answered`` (bool) says which samples had their own. ``command_topic`` and ``status_topic`` name other
     topics of those types (a controller replayed with remapped outputs, e.g.
     ``/replay/command``); the keys below are the same.
 
@@ -383,8 +383,8 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
 
         and integer counts: ``missing_commands`` (state samples without a command:
         dropped, or held with ``hold_commands``), and ``missing_reference``,
-        ``missing_status`` (of the answered samples), ``missing_truth`` (kept samples
-        with NaN/default values). A topic absent from the file leaves its
+        ``missing_status``, ``missing_truth`` (kept samples with NaN/default values;
+        for the status, the answered samples only). A topic absent from the file leaves its
         keys (and its count) out; without ``/actuator/state`` only
         ``missing_commands`` = 0 is returned; without ``/actuator/command`` no sample
         is dropped.
@@ -413,7 +413,12 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
         if hold_commands:
             out["answered"] = keep
             last = np.maximum.accumulate(np.where(keep, np.arange(keep.size), -1))  # last answered so far
-            cmd_idx = np.where(last >= 0, cmd_idx[np.maximum(last, 0)], -1)
+
+            def held(idx: np.ndarray) -> np.ndarray:
+                """Per state sample: ``idx`` of the last answered sample at or before it."""
+                return np.where(last >= 0, idx[np.maximum(last, 0)], -1)
+
+            cmd_idx = held(cmd_idx)
         else:
             samples, cmd_idx = samples[keep], cmd_idx[keep]
             states = [s for s, k in zip(states, keep) if k]
@@ -451,11 +456,13 @@ def signals_from_bag(path: str | os.PathLike, *, recover: bool = False,
     if STATUS_TOPIC in bag:
         st_samples, statuses = _first_by_sample(bag[STATUS_TOPIC])
         st_idx = _lookup(st_samples, samples)
+        out["missing_status"] = int(np.count_nonzero((st_idx < 0) & out.get("answered", True)))  # answered ones
+        if "answered" in out:
+            st_idx = held(st_idx)  # a held command's status: saturated or not, as it was sent
         out["saturated"] = _column(statuses, st_idx, lambda m: bool(m.saturated), bool, False)
         out["surface"] = _column(statuses, st_idx, lambda m: m.surface)
         out["phase"] = _column(statuses, st_idx, lambda m: m.phase, np.int16, -1)
         out["sigma_2"] = _column(statuses, st_idx, lambda m: m.sigma_2)
-        out["missing_status"] = int(np.count_nonzero((st_idx < 0) & out.get("answered", True)))  # answered ones
 
     if TRUTH_TOPIC in bag:
         tr_samples, truths = _first_by_sample(bag[TRUTH_TOPIC])

@@ -9,11 +9,9 @@ from __future__ import annotations
 import argparse
 
 from ..core.errors import ParameterError
-from ..core.plant import PlantParams
+from ..core.plant import SEED_MAX, PlantParams
 
 __all__ = ["add_plant_arguments", "plant_params"]
-
-SEED_MAX = 2**31 - 1  # the plant_simulator node's seed range, [0, SEED_MAX]
 
 # PlantParams field -> the option that sets it (for error messages naming the option).
 _OPTION_OF_FIELD = {"mass_factor": "--mass", "dry_friction_factor": "--friction", "viscous_factor": "--viscous",
@@ -36,8 +34,11 @@ def add_plant_arguments(ap: argparse.ArgumentParser) -> None:
                     help="Hz, second-order valve lag (0: none, the paper's model)")
 
 
-def plant_params(args: argparse.Namespace, options: dict[str, str] | None = None, **extra) -> PlantParams:
+def plant_params(args: argparse.Namespace, options: dict[str, str] | None = None, seeds: int = 1,
+                 **extra) -> PlantParams:
     """The :class:`PlantParams` those options (and the fields ``extra``) give.
+
+    ``seeds``: the runs will take the seeds ``--seed`` to ``--seed + seeds - 1``.
 
     Raises
     ------
@@ -47,8 +48,9 @@ def plant_params(args: argparse.Namespace, options: dict[str, str] | None = None
     """
     if not args.mass > 0:
         raise ParameterError("--mass", f"must be > 0 kg, got {args.mass:g}")
-    if not 0 <= args.seed <= SEED_MAX:
-        raise ParameterError("--seed", f"must be in [0, {SEED_MAX}], got {args.seed}")
+    if not 0 <= args.seed <= SEED_MAX - (seeds - 1):
+        more = f" less {seeds - 1} for --seeds {seeds}" if seeds > 1 else ""
+        raise ParameterError("--seed", f"must be in [0, {SEED_MAX}{more}], got {args.seed}")
     fields = {"mass_factor": args.mass / PlantParams.mass_nominal, "dry_friction_factor": args.friction,
               "viscous_factor": args.viscous, "phi_factor": args.phi, "psi_factor": args.psi,
               "noise": args.noise == "on", "seed": args.seed, "valve_bandwidth": args.valve_bandwidth}

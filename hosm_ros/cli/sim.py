@@ -93,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def setup_from_args(args: argparse.Namespace):
     """Plant, controller and trajectory parameters from parsed arguments."""
-    plant = plant_params(args)
+    plant = plant_params(args, seeds=args.seeds)
     ctrl = ControllerParams(mode=args.mode, acceleration_source=args.acceleration, force_table=args.force)
     for name, value in (("alpha", args.alpha), ("alpha_1", args.alpha1), ("alpha_2", args.alpha2)):
         if value is not None:

@@ -40,6 +40,7 @@ __all__ = [
     "orifice_flow",
     "valve_flow",
     "TABLE1",
+    "SEED_MAX",
 ]
 
 # ISO 6358 reference conditions.
@@ -57,6 +58,9 @@ TABLE1 = {
 
 # State vector layout (indices into Plant.x).
 P_P, P_N, VEL, POS, XVP, DXVP, XVN, DXVN, VFILT, AIR = range(10)
+
+
+SEED_MAX = 2**31 - 1  # largest noise seed: a ROS integer parameter's, as the simulator node takes it
 
 
 class ChamberVolumes:
@@ -133,7 +137,7 @@ class PlantParams(ChamberVolumes):
     velocity_noise: float = 1.0e-3  # m/s, standard deviation
     pressure_noise: float = 500.0  # Pa, standard deviation
     pressure_resolution: float = 1.0e6 / 65536  # Pa, 16-bit over 10 bar
-    seed: int = 0
+    seed: int = 0  # in [0, SEED_MAX]
     # Integration.
     sampling_period: float = 1.0e-3  # s
     substeps: int = 5  # RK4 steps per sampling period

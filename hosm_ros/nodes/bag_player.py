@@ -579,7 +579,7 @@ class BagPlayer(Node):
 
 
 def main(args=None):
-    exit_on_help(NODE_NAME, __doc__, SPECS)
+    exit_on_help(NODE_NAME, __doc__, SPECS, args)
     _received = note_signals()  # before rclpy.init, so its handlers chain to these
     if init_rclpy(NODE_NAME, args, signal_handler_options=SignalHandlerOptions.ALL):
         return 2

@@ -596,7 +596,7 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
 
 
 def main(args=None):
-    exit_on_help(NODE_NAME, __doc__, SPECS)
+    exit_on_help(NODE_NAME, __doc__, SPECS, args)
     # SIGINT and SIGTERM are only noted (rclpy installs no handler of its own): the loop
     # then stops, the file is closed while the node and the middleware still run, and
     # only then is the node destroyed. A middleware slow to let go of the node (after a

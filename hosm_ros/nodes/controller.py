@@ -24,8 +24,9 @@ Reference matching
     controller keeps the recent ones keyed by stamp (ns) and answers state k with
     the sample whose stamp equals the state's, else the nearest within T/2.
     With none: in lock-step (``use_sim_time``) the answer is deferred until that
-    reference arrives, which keeps the run deterministic (the simulator waits);
-    in real time the safe command goes out at once.
+    reference arrives, which keeps the run deterministic (the simulator waits), unless
+    later references have come (then none will: a reference on another sampling
+    period), when the safe command goes out at once, as it does in real time.
 
 Safe command and faults
     u_P = u_N = 0 V (valves centred: the air is held and the load stays put), with
@@ -360,9 +361,22 @@ class Controller(LifecycleNode):
         if len(self._ref_stamps) > REFERENCE_KEEP:
             self._drop_before(self._ref_stamps[-REFERENCE_KEEP])
         pending = self._pending
-        if pending is not None and self._match(_ns(pending.header.stamp)) is not None:
-            self._pending = None
-            self._answer(pending, time.perf_counter())
+        if pending is not None:
+            stamp_ns = _ns(pending.header.stamp)
+            if self._match(stamp_ns) is not None or self._reference_passed(pending, stamp_ns):
+                self._pending = None
+                self._answer(pending, time.perf_counter())
+
+    def _reference_passed(self, state: ActuatorState, stamp_ns: int) -> bool:
+        """Lock-step, no reference for ``state``: whether later ones came, so none will (the
+        reference publishes in order); then it is answered at once (no reference: the safe
+        command), not after the simulator's lock-step timeout."""
+        if not (self._ref_stamps and self._ref_stamps[-1] > stamp_ns + self.period_ns // 2):
+            return False
+        period, sample = self.params.sampling_period, state.sample
+        self._warn("reference_grid", lambda: f"no reference sample for state {sample}, later ones arrived: is "
+                   f"the reference's sampling_period this controller's, {period:g} s?")
+        return True
 
     def _match(self, stamp_ns: int) -> Reference | None:
         """The reference for ``stamp_ns``: same stamp, else the nearest within T/2."""
@@ -412,17 +426,10 @@ class Controller(LifecycleNode):
                 gap, sample = msg.sample - last - 1, msg.sample
                 self._warn("missed", lambda: f"missed {gap} state sample(s) before {sample}")
         stamp_ns = _ns(msg.header.stamp)
-        if self.lockstep and self._match(stamp_ns) is None:
-            if not (self._ref_stamps and self._ref_stamps[-1] > stamp_ns + self.period_ns // 2):
-                self._pending = msg  # answered when its reference arrives
-                self.counts["deferred"] += 1
-                return
-            # Later references came and none for this instant: none will (the reference
-            # publishes in order). Answered now (no reference: the safe command), not after
-            # the simulator's lock-step timeout.
-            period, sample = self.params.sampling_period, msg.sample
-            self._warn("reference_grid", lambda: f"no reference sample for state {sample}, later ones arrived: is "
-                       f"the reference's sampling_period this controller's, {period:g} s?")
+        if self.lockstep and self._match(stamp_ns) is None and not self._reference_passed(msg, stamp_ns):
+            self._pending = msg  # answered when its reference arrives (or a later one does)
+            self.counts["deferred"] += 1
+            return
         self._answer(msg, start)
 
     def _law_time(self, stamp_ns: int) -> float:
@@ -590,7 +597,7 @@ class Controller(LifecycleNode):
 
 
 def main(args=None):
-    exit_on_help(NODE_NAME, __doc__, SPECS)
+    exit_on_help(NODE_NAME, __doc__, SPECS, args)
     sys.exit(run_node(NODE_NAME, Controller, {HosmError: 2}, args))  # HosmError: a bad gain table
 
 

@@ -550,7 +550,7 @@ class HardwareDriver(LifecycleNode):
 
 
 def main(args=None):
-    exit_on_help(NODE_NAME, __doc__, SPECS)
+    exit_on_help(NODE_NAME, __doc__, SPECS, args)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     sys.exit(run_node(NODE_NAME, HardwareDriver, args=args))
 

@@ -85,7 +85,7 @@ from rosgraph_msgs.msg import Clock
 
 from hosm_ros import qos
 from hosm_ros.core.errors import HosmError, ParameterError
-from hosm_ros.core.plant import Plant, PlantParams
+from hosm_ros.core.plant import SEED_MAX, Plant, PlantParams
 from hosm_ros.diagnostics import (ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, count_values,
                                   percentile_values)
 from hosm_ros.drivers.safety import APPLIED, SAFE_COMMAND, CommandWatchdog, command_valid
@@ -143,7 +143,7 @@ SPECS = [
               "psi(p, u) (Table 1: 0.85-1.15)", min=0.01, max=100.0),
     # Sensors.
     ParamSpec("noise", bool, _D.noise, "", "sensor noise and quantization on"),
-    ParamSpec("seed", int, _D.seed, "", "seed of the sensor noise", min=0, max=2**31 - 1),
+    ParamSpec("seed", int, _D.seed, "", "seed of the sensor noise", min=0, max=SEED_MAX),
     # Valves and supply.
     ParamSpec("valve_bandwidth", float, _D.valve_bandwidth, "Hz", "second-order valve lag "
               "(0: none, as the paper's model)", min=0.0, max=1e5),
@@ -523,7 +523,7 @@ class PlantSimulator(Node):
 
 
 def main(args=None):
-    exit_on_help(NODE_NAME, __doc__, SPECS)
+    exit_on_help(NODE_NAME, __doc__, SPECS, args)
     sys.exit(run_node(NODE_NAME, PlantSimulator, {GraphTimeout: 1}, args))
 
 

@@ -275,7 +275,7 @@ class ReferenceNode(Node):
 
 
 def main(args=None):
-    exit_on_help(NODE_NAME, __doc__, SPECS)
+    exit_on_help(NODE_NAME, __doc__, SPECS, args)
     sys.exit(run_node(NODE_NAME, ReferenceNode, args=args))
 
 

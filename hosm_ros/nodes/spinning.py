@@ -299,11 +299,17 @@ def note_signals() -> list[str]:
 
 def init_rclpy(name: str, args=None, **options) -> int:
     """``rclpy.init``; 0, or 2 with the reason on stderr when rcl refuses the command line
-    (``-p alpha:=`` with no value, an unknown ``--ros-args`` flag): bad input, not a crash."""
+    (``-p alpha:=`` with no value, an unknown ``--ros-args`` flag): bad input, not a crash.
+    Any other failure of the middleware is raised."""
     try:
         rclpy.init(args=args, **options)
-    except _rclpy.RCLError as exc:
+    except _rclpy.RCLError as exc:  # a rule rcl cannot parse comes as the base class
+        if not (isinstance(exc, _rclpy.RCLInvalidROSArgsError) or "parse" in str(exc)):
+            raise
         print(f"[ERROR] [{name}]: invalid arguments: {exc}", file=sys.stderr)
+        return 2
+    except _rclpy.UnknownROSArgsError as exc:
+        print(f"[ERROR] [{name}]: unknown ROS arguments: {exc} (see --ros-args --help)", file=sys.stderr)
         return 2
     return 0
 
