@@ -3,12 +3,17 @@
 
     ros2 launch hosm_ros hosm.launch.py mode:=mimo timing:=lockstep bag:=bags/run.mcap
 
+Without ``bag:=``, each launch records a new ``bags/run-<time>.mcap`` (the recorder
+refuses to overwrite a bag).
+
 The same four nodes and parameters as ``hosm-bringup``, which is what this
 repository tests (launch is not installable from PyPI wheels, so this file is
 not exercised by the test suite). Differences: no check that the graph is
 connected before the simulator starts (its own wait covers its subscribers), and
 the launch ends when the simulator exits (``duration`` > 0).
 """
+
+import datetime
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
@@ -39,7 +44,8 @@ def generate_launch_description():
         DeclareLaunchArgument("mode", default_value="siso", description="siso | mimo"),
         DeclareLaunchArgument("timing", default_value="realtime", description="lockstep | realtime"),
         DeclareLaunchArgument("duration", default_value="6.048", description="s of simulated time"),
-        DeclareLaunchArgument("bag", default_value="bags/run.mcap", description="MCAP file to write"),
+        DeclareLaunchArgument("bag", default_value=f"bags/run-{datetime.datetime.now():%Y%m%d-%H%M%S}.mcap",
+                              description="MCAP file to write (it must not exist)"),
         DeclareLaunchArgument("record", default_value="true", description="start the bag recorder"),
         DeclareLaunchArgument("params", description="parameter file",
                               default_value=PathJoinSubstitution([FindPackageShare("hosm_ros"), "config",
