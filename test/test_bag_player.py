@@ -261,12 +261,16 @@ def test_plays_the_selected_topics_remapped_with_their_timing_and_clock(node, or
     assert [d for _, d in got['/actuator/state']] == [d for _, d in states]  # same bytes, same order
     assert [d for _, d in got['/old/reference']] == [d for _, d in refs]
     assert got['/actuator/command'] == []  # not selected
-    # timing: the arrival spacing is the recorded spacing / rate (loose: a busy machine)
+    # timing: the arrival spacing is the recorded spacing / rate. Never faster in all; over
+    # windows of 100 messages (50 ms here: the middleware delivers in bursts of a few ms),
+    # the typical (median) window as scheduled. A stall of the machine (seconds, seen on a
+    # loaded host) lengthens the windows it falls in and the total, not the median.
     arrivals = np.array([t for t, _ in got['/actuator/state']])
-    span = (states[-1][0] - states[0][0]) / NS / rate
-    assert span * 0.9 < arrivals[-1] - arrivals[0] < span * 1.5 + 0.3
-    mid = len(arrivals) // 2
-    assert (arrivals[mid] - arrivals[0]) == pytest.approx(span / 2, abs=0.25 * span)
+    logged = np.array([t for t, _ in states]) / NS
+    span = (logged[-1] - logged[0]) / rate
+    assert arrivals[-1] - arrivals[0] > span * 0.9
+    ratio = (arrivals[100:] - arrivals[:-100]) / ((logged[100:] - logged[:-100]) / rate)
+    assert np.median(ratio) == pytest.approx(1.0, rel=0.2), np.percentile(ratio, [5, 50, 95])
     # /clock: the log times of the messages, never backwards, ending at the last one
     clock = [rclpy.serialization.deserialize_message(d, Clock).clock for _, d in got['/clock']]
     clock_ns = [c.sec * NS + c.nanosec for c in clock]
