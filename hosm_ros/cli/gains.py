@@ -63,8 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--preset", choices=sorted(gains.PRESETS),
                    help="start from a preset (other options override it); also names the default --out "
-                        "file gains_<preset>.csv in hosm_ros' config/, where the controller finds it. Without it, options override the 'default' preset "
-                        "and nothing is written unless --out or --print")
+                        "file gains_<preset>.csv in hosm_ros' config/, where the controller finds it. "
+                        "Without it, options override the 'default' preset and nothing is written unless "
+                        "--out or --print")
     p.add_argument("--order", type=int, help="sliding order r >= 2 (relative degree)")
     q = p.add_mutually_exclusive_group()
     q.add_argument("--q", help='diagonal of Q (r values), e.g. "1,1,7e-3"')

@@ -95,6 +95,7 @@ from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 
 from hosm_ros import qos as hosm_qos
+from hosm_ros.analysis import COMMAND_TYPE as VALVE_COMMAND_TYPE  # played only when named in topics
 from hosm_ros.bag.directory import is_bag_directory
 from hosm_ros.bag.reader import (
     CLOCK_TOPIC,
@@ -112,7 +113,6 @@ from hosm_ros.nodes.spinning import init_rclpy, note_signals, try_shutdown
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
-VALVE_COMMAND_TYPE = "hosm_ros_msgs/msg/ValveCommand"  # played only when named in topics
 DEFAULT_DEPTH = 10  # keep last, for a topic recorded without QoS metadata
 UNKNOWN_DEPTH = 100  # keep last, when the recorded depth is unknown (a remote publisher):
 # a 1 kHz topic published in bursts (the /reference look-ahead, 50 samples) fits
@@ -303,7 +303,8 @@ class BagPlayer(Node):
         if self.t0 > self.bag_end:
             raise ParameterError("start_offset", f"{v['start_offset']:g} s is past the bag's end "
                                                  f"({(self.bag_end - self.bag_start) / _NS:.3f} s)")
-        chosen = list(v["topics"]) or sorted(t for t, info in topics.items() if info.type != VALVE_COMMAND_TYPE)
+        held_back = [] if v["topics"] else sorted(t for t, info in topics.items() if info.type == VALVE_COMMAND_TYPE)
+        chosen = list(v["topics"]) or sorted(t for t in topics if t not in held_back)
         unknown = [t for t in chosen if t not in topics]
         if unknown:
             raise ParameterError("topics", f"not in the bag: {', '.join(unknown)} "
@@ -313,8 +314,7 @@ class BagPlayer(Node):
         remap = parse_remap(v["remap"], set(topics))
         log = self.get_logger()
         log.info(f"parameters: {format_values(v, SPECS)}")
-        held_back = [t for t, info in sorted(topics.items()) if info.type == VALVE_COMMAND_TYPE and t not in chosen]
-        if held_back and not v["topics"]:
+        if held_back:
             log.info(f"not played: {', '.join(held_back)} ({VALVE_COMMAND_TYPE}: a driver listening would apply "
                      "the recorded voltages; name it in topics to play it)")
         for name in unknown_overrides(self, SPECS):

@@ -325,8 +325,8 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     Exit status: 0 after SIGINT/SIGTERM (the normal way to stop a node; Jazzy
     raises KeyboardInterrupt or ExternalShutdownException) or the end of the run;
     2 for a :class:`~hosm_ros.core.errors.ParameterError` ("invalid parameter
-    ...", naming it) or a command line rcl cannot parse; ``errors[type]`` for the error types given (their text
-    logged).
+    ...", naming it) or a command line rcl cannot parse; ``errors[type]`` for the
+    error types given (their text logged).
     """
     from hosm_ros.core.errors import ParameterError  # the core stays import-light
 
