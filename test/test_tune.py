@@ -2,6 +2,7 @@
 writes, the refinement's determinism, bad options. Small workloads, no timing."""
 
 import random
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,10 +10,12 @@ import yaml
 
 from hosm_ros.cli import sweep, tune
 from hosm_ros.core.batch import simulate_batch
-from hosm_ros.core.control import ControllerParams
+from hosm_ros.core.control import PAPER_LAW, ControllerParams
 from hosm_ros.core.gains import PRESETS, compute_gain_table, load_gain_table
+from hosm_ros.core.plant import plant_preset
 from hosm_ros.core.trajectory import Trajectory
 from hosm_ros.engine import RunSet, plant_runs
+from hosm_ros.paths import config_file
 
 DURATION = 0.2  # s per run
 
@@ -22,21 +25,30 @@ def EXPLICIT(**fields) -> ControllerParams:
     return ControllerParams(law="explicit", acceleration_source="derivative", **fields)
 
 
+# Without the paper-model bound, screened on the first draws.
 TINY = ["--plant", "paper", "--mode", "siso", "--no-corners", "--draws", "2", "--screen-draws", "2",
         "--laws", "explicit", "--sources", "derivative", "--refine", "0", "--duration", str(DURATION),
-        "--scheduler", "processes", "--workers", "1", "--no-progress"]
+        "--scheduler", "processes", "--workers", "1", "--no-progress", "--paper-ratio", "0", "--screen", "first"]
+
+
+def direct_metrics(epsilon: float, controller: ControllerParams, plants) -> list:
+    """The metrics of ``controller`` with the table of ``epsilon`` on ``plants``, by simulate_batch alone."""
+    p = PRESETS["default"]
+    table = compute_gain_table(3, p["Q"], p["t_F"], epsilon)
+    return simulate_batch(list(plants), controller, table, Trajectory(), duration=DURATION).metrics
+
+
+def tiny_draws(draws: int) -> list:
+    """The plants of TINY's runs (its first ``draws`` draws)."""
+    runs = plant_runs(RunSet(preset="paper", valve_range=(0.0, 0.0), delay_range=(0, 0), corners=False, draws=draws,
+                             seed=1), "siso")
+    return [plant for _, plant in runs]
 
 
 def direct_cost(epsilon: float, alpha: float, draws: int = 2) -> float:
     """m, the worst max error of a candidate on TINY's runs (or the first ``draws``), by
     simulate_batch alone."""
-    p = PRESETS["default"]
-    table = compute_gain_table(3, p["Q"], p["t_F"], epsilon)
-    runs = plant_runs(RunSet(preset="paper", valve_range=(0.0, 0.0), delay_range=(0, 0), corners=False, draws=draws,
-                             seed=1), "siso")
-    result = simulate_batch([plant for _, plant in runs], EXPLICIT(alpha=alpha), table, Trajectory(),
-                            duration=DURATION)
-    return max(m.max_error_m for m in result.metrics)
+    return max(m.max_error_m for m in direct_metrics(epsilon, EXPLICIT(alpha=alpha), tiny_draws(draws)))
 
 
 def test_tiny_search_picks_the_directly_best_candidate_and_writes_its_files(tmp_path, capsys):
@@ -87,14 +99,80 @@ def test_the_winner_is_the_finalist_best_on_the_full_set(tmp_path, capsys):
 def test_yaml_names_are_controller_node_parameters(tmp_path):
     from hosm_ros.nodes.controller import SPECS
 
-    candidate = tune.grid("mimo", ("implicit",), ("model",), (0.03,), (1.0,))[0]
+    candidate = tune.grid("mimo", ("implicit",), ("model",), (0.02,), (1.0,))[0]
     p = PRESETS["default"]
-    _, path = tune.write_tuning(tmp_path, candidate, compute_gain_table(3, p["Q"], p["t_F"], 0.03))
+    table_path, path = tune.write_tuning(tmp_path, candidate, compute_gain_table(3, p["Q"], p["t_F"], 0.02))
     params = yaml.safe_load(path.read_text())["controller"]["ros__parameters"]
     assert set(params) <= {spec.name for spec in SPECS}
-    assert {"law", "implicit_horizon", "acceleration_source", "model_cutoff", "alpha_1", "alpha_2",
-            "gains_file"} <= set(params)
-    assert tune.read_tuning(path)[0] == candidate.controller
+    assert {"law", "implicit_horizon", "pressure_horizon", "acceleration_source", "model_cutoff", "alpha_1",
+            "alpha_2", "gains_file"} <= set(params)
+    assert tune.read_tuning(path) == (candidate.controller, str(table_path.resolve()))
+
+
+def test_a_winner_at_the_default_epsilon_names_the_shipped_table_and_writes_no_copy(tmp_path):
+    candidate = tune.grid("siso", ("implicit",), ("model",), (PRESETS["default"]["epsilon"],), (1.0,))[0]
+    shipped = load_gain_table(config_file("gains_default.csv"))
+    (path,) = tune.write_tuning(tmp_path, candidate, shipped)
+    assert sorted(tmp_path.iterdir()) == [path]
+    controller, gains = tune.read_tuning(path)
+    assert controller == candidate.controller and gains == str(config_file("gains_default.csv"))
+
+
+def test_the_paper_model_bound_picks_the_best_of_the_quiet_and_accurate(tmp_path, capsys):
+    """With --paper-ratio, a candidate counts only if, on the paper's model, it is as accurate as
+    the paper's law and RATIO times quieter (seed means), both laws run here by simulate_batch."""
+    ratio, seeds = 1.5, 2
+    argv = TINY + ["--epsilons", "0.05,0.08", "--gain-factors", "0.5,1", "--max-chattering", "100",
+                   "--paper-ratio", str(ratio), "--paper-seeds", str(seeds), "--out", str(tmp_path)]
+    assert tune.main(argv) == 0
+    out = capsys.readouterr().out
+    papers = [replace(plant_preset("paper", noise=True), seed=i) for i in range(seeds)]
+    ref = direct_metrics(0.03, ControllerParams(**PAPER_LAW), papers)
+    ref_error, ref_chattering = np.mean([m.max_error_m for m in ref]), np.mean([m.chattering_v for m in ref])
+    alpha = ControllerParams().alpha
+    bench, feasible = {}, {}
+    for eps in (0.05, 0.08):
+        for f in (0.5, 1.0):
+            bench[eps, f * alpha] = direct_cost(eps, f * alpha)
+            paper = direct_metrics(eps, EXPLICIT(alpha=f * alpha), papers)
+            feasible[eps, f * alpha] = (np.mean([m.chattering_v for m in paper]) <= ref_chattering / ratio
+                                        and np.mean([m.max_error_m for m in paper]) <= ref_error)
+    best = min(bench, key=bench.get)
+    quiet = min((k for k in bench if feasible[k]), key=bench.get)
+    assert quiet != best and not all(feasible.values())  # the bound decides here
+    params = yaml.safe_load((tmp_path / "tuning_siso.yaml").read_text())["controller"]["ros__parameters"]
+    assert (load_gain_table(params["gains_file"]).epsilon, params["alpha"]) == quiet
+    assert (f"mean max error <= {ref_error * 1e3:.3f} mm and mean chattering <= {ref_chattering / ratio:.2f} V"
+            in out)
+
+
+def test_the_hardest_screen_is_the_draws_of_the_bases_largest_errors(tmp_path, capsys):
+    base = tune.grid("siso", ("explicit",), ("derivative",), (0.05,), (0.5,))[0]
+    p = PRESETS["default"]
+    *_, base_file = tune.write_tuning(tmp_path / "base", base, compute_gain_table(3, p["Q"], p["t_F"], 0.05))
+    draws, screened = 4, 2
+    argv = TINY + ["--draws", str(draws), "--screen-draws", str(screened), "--screen", "hardest",
+                   "--base", str(base_file), "--epsilons", "0.08", "--gain-factors", "1", "--max-chattering", "100",
+                   "--out", str(tmp_path), "--json"]
+    assert tune.main(argv) == 0
+    report = yaml.safe_load(capsys.readouterr().out)["siso"]
+    errors = [m.max_error_m for m in direct_metrics(0.05, base.controller, tiny_draws(draws))]
+    hardest = sorted(sorted(range(draws), key=errors.__getitem__)[-screened:])
+    assert report["screen"] == [f"siso/monte carlo/{i:03d}" for i in hardest]
+    assert hardest != list(range(screened))  # not the first draws
+    assert report["verification"][-1]["runs"] == draws
+
+
+def test_held_knobs_stay_at_the_parents():
+    parents = tune.grid("mimo", ("implicit",), ("model",), (0.03, 0.05), (1.0,))
+    hold = ("epsilon", "implicit_horizon", "model_cutoff")
+    out = tune.refine(parents, 8, random.Random(2), set(parents), hold)
+    assert len(out) == 8
+    for c in out:
+        parent = next(p for p in parents if p.epsilon == c.epsilon)
+        assert all(getattr(c.controller, n) == getattr(parent.controller, n) for n in hold[1:])
+        assert any(getattr(c.controller, n) != getattr(parent.controller, n)
+                   for n in ("alpha_1", "alpha_2", "pressure_horizon"))
 
 
 def test_no_feasible_candidate_writes_nothing_and_exits_1(tmp_path, capsys):
@@ -128,6 +206,14 @@ def test_cost_is_worst_error_under_the_bound_and_infinite_above():
     over = tune.score(candidate, [worse], 2.0)
     assert over.cost == np.inf and over.excess == pytest.approx(0.5)
     assert tune.score(candidate, [{**row, "diverged": True}], 2.0).excess == 1.0
+    # The paper-model target: the paper's law's 0.2 mm and 8 V / 4, on seed means of the paper rows only.
+    target = tune.PaperTarget(tune.PaperFigures(2, 0, 2e-4, 8.0), 4.0)
+    paper = {**row, "key": "p", "label": "siso/paper model/000", "max_error_m": 1e-4, "chattering_v": 1.5}
+    assert tune.score(candidate, [row, paper], 2.0, target).cost == 1e-4
+    loud = tune.score(candidate, [row, paper, {**paper, "key": "q", "chattering_v": 3.5}], 2.0, target)
+    assert loud.cost == np.inf and loud.excess == pytest.approx(0.25) and loud.paper.chattering_v == 2.5
+    coarse = tune.score(candidate, [row, {**paper, "max_error_m": 3e-4}], 2.0, target)
+    assert coarse.cost == np.inf and coarse.excess == pytest.approx(0.5)
 
 
 @pytest.mark.parametrize("argv, name", [
@@ -139,6 +225,10 @@ def test_cost_is_worst_error_under_the_bound_and_infinite_above():
     (["--screen-draws", "-1"], "--screen-draws"),
     (["--refine", "-1"], "--refine"),
     (["--max-chattering", "0"], "--max-chattering"),
+    (["--paper-ratio", "-1"], "--paper-ratio"),
+    (["--paper-seeds", "0"], "--paper-seeds"),
+    (["--hold", "epsilon,beta"], "--hold"),
+    (["--base", "/nonexistent/tuning.yaml"], "--base"),
     (["--valve-range", "0,100"], "--valve-range"),
     (["--delay-range", "2,1"], "--delay-range"),
     (["--scheduler", "elsewhere"], "--scheduler"),

@@ -12,34 +12,50 @@ The plants: the extended Table 1 of :mod:`hosm_ros.engine` for the stated
 valve and delay, or ``--corners-at hardest``, and Monte Carlo draws of all seven
 parameters).
 
-The cost, minimized: the worst max error over the runs (m), provided no run
-diverged and the median chattering (mean |du| of the command, over the runs)
-is at most ``--max-chattering``; otherwise infinite. Among infinite costs the
-candidate that violates least ranks first (diverged runs, then the relative
-excess of chattering), so that a search with no feasible candidate still
-says which came closest.
+The cost, minimized: the worst max error over the runs (m), provided
+
+- no run diverged and the median chattering (mean |du| of the command, over
+  the runs) is at most ``--max-chattering``;
+- on the paper's model (``--paper-seeds`` noise seeds 0, 1, ... of the
+  ``paper`` preset, the runs of ``hosm-sim --plant paper --seeds 16``), the
+  candidate is as accurate as the paper's law (``PAPER_LAW``, the default
+  table) and ``--paper-ratio`` times quieter: its seed-mean max error at most
+  the paper's law's, its seed-mean chattering at most the paper's law's
+  divided by the ratio (4 by default; 0 leaves this out). The paper's law is
+  run on the same seeds in the same run;
+
+otherwise infinite. Among infinite costs the candidate that violates least
+ranks first (diverged runs plus the relative excesses), so that a search with
+no feasible candidate still says which came closest.
 
 The search, deterministic from ``--seed``:
 
 1. grid: every law of ``--laws`` x source of ``--sources`` x epsilon of
-   ``--epsilons`` x factor of ``--gain-factors`` on the default position
-   gain, the other knobs at the shipped defaults (``ControllerParams()``);
+   ``--epsilons`` x factor of ``--gain-factors`` on the base's position
+   gain, the other knobs at the base's: the shipped defaults
+   (``ControllerParams()``) or ``--base FILE`` (a tuning YAML);
 2. refinement: ``--refine`` candidates, each around one of the 4 best so
    far in turn, every continuous knob of it (epsilon, position gain,
-   alpha_2, implicit_horizon, the source's constant) multiplied by a factor
-   log-uniform in [1/1.5, 1.5] (epsilon to 0.1 ms, the others to 4
-   significant digits; epsilon and implicit_horizon at least one period);
+   alpha_2 and pressure_horizon (MIMO), implicit_horizon, the source's
+   constant) but those of ``--hold`` multiplied by a factor log-uniform in
+   [1/1.5, 1.5] (epsilon to 0.1 ms, the others to 4 significant digits;
+   epsilon and the horizons at least one period);
 3. verification: the :data:`FINALISTS` best of the reduced set on the full set; the
    winner is the one of lowest cost there. (Eight draws do not show every hard plant:
    around the shipped tuning, the best SISO candidate of the reduced set, 0.64 mm there,
    diverged on 2 of the 200 draws, and the best MIMO one went from 1.17 to 1.87 mm.)
 
-Stages 1 and 2 evaluate each candidate on a reduced set (the corners and the
-first ``--screen-draws`` draws of the full set: runs the verification then
-reuses); a candidate whose gain table the controller refuses (the sampled
-loop's holdability check) is skipped. The winner's gain table and a ROS 2
-parameter file for the controller node go to ``--out``:
-``gains_tuned_<mode>.csv`` and ``tuning_<mode>.yaml``
+Stages 1 and 2 evaluate each candidate on a reduced set, the screen: the
+corners and ``--screen-draws`` draws of the full set (runs the verification
+then reuses), with ``--screen hardest`` (the default) the draws on which the
+base had its largest max errors (the base is run on the full set first; hard
+plants are hard for every tuning: a light load on a slow valve with two
+periods of delay), with ``--screen first`` the first draws. A candidate whose
+gain table the controller refuses (the sampled loop's holdability check) is
+skipped. The winner's ROS 2 parameter file for the controller node goes to
+``--out`` as ``tuning_<mode>.yaml``, with its gain table
+``gains_tuned_<mode>.csv`` (or the shipped ``gains_default.csv`` when the
+winner's epsilon is the default's: the search runs that file)
 (``controller --ros-args --params-file config/tuning_siso.yaml``;
 ``hosm-sweep --tuning`` reads it too).
 
@@ -52,6 +68,7 @@ Example::
 
     hosm-tune --mode siso                       # bench plant, 50-150 Hz, 0-2 periods, noise on
     hosm-tune --mode mimo --valve-range 80,150 --delay-range 1 --results mimo-tune.jsonl
+    hosm-tune --mode mimo --base config/tuning_siso.yaml --hold epsilon,implicit_horizon,model_cutoff
     hosm-tune --bench-engine --duration 1
 """
 
@@ -65,12 +82,14 @@ import sys
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
+import numpy as np
 import yaml
 
-from ..core.control import ACCELERATION_SOURCES, LAWS, ControllerParams, SlidingModeController
+from ..core.control import ACCELERATION_SOURCES, LAWS, PAPER_LAW, ControllerParams, SlidingModeController
 from ..core.errors import HosmError, ParameterError
-from ..core.gains import PRESETS, GainTable, compute_gain_table, save_gain_table
+from ..core.gains import PRESETS, GainTable, compute_gain_table, load_gain_table, save_gain_table
 from ..core.nominal import fit_nominal_model
+from ..core.plant import plant_preset
 from ..engine import (
     Engine, ResultsFile, RunSet, SetSummary, Setup, add_engine_arguments, add_run_set_arguments,
     bench_engine, engine_from_args, format_summary, make_chunks, plant_runs, run_set_from_args,
@@ -79,8 +98,9 @@ from ..engine import (
 from ..paths import config_dir, config_file
 from . import json_text
 
-__all__ = ["main", "build_parser", "Candidate", "Score", "score", "grid", "refine", "evaluate", "tune",
-           "write_tuning", "read_tuning", "MAX_CHATTERING", "SOURCE_CONSTANT", "BENCH_MIN_RUNS"]
+__all__ = ["main", "build_parser", "Candidate", "Score", "PaperFigures", "PaperTarget", "score", "grid", "refine",
+           "evaluate", "tune", "paper_runs", "write_tuning", "read_tuning", "MAX_CHATTERING", "SOURCE_CONSTANT",
+           "BENCH_MIN_RUNS", "PAPER_RATIO", "PAPER_SEEDS", "SCREENS", "HOLDABLE"]
 
 MAX_CHATTERING = {"siso": 2.0, "mimo": 1.3}  # V, default bound on the median mean |du|
 SOURCE_CONSTANT = {"filtered": "acceleration_cutoff", "levant": "levant_lipschitz", "model": "model_cutoff"}
@@ -89,10 +109,20 @@ PARENTS = 4  # refinement candidates are drawn around the best PARENTS so far
 FINALISTS = 4  # the best candidates of the reduced set, verified on the full set
 SPREAD = 1.5  # refinement factors are log-uniform in [1/SPREAD, SPREAD]
 BENCH_MIN_RUNS = 1000
+PAPER_RATIO = 4.0  # default --paper-ratio: issue 11's target, 4x quieter than the paper's law on its model
+PAPER_SEEDS = 16  # default --paper-seeds: hosm-sim --plant paper --seeds 16
+PAPER_SET = "paper model"  # the set name in the labels of the paper-model runs
+SCREENS = ("hardest", "first")
+DEFAULT_GAINS = "gains_default.csv"  # the shipped table: PRESETS["default"] saved by hosm-gains
 # Controller node parameters of the YAML (ControllerParams fields of the same names), besides the gains.
-YAML_FIELDS = ("mode", "law", "implicit_horizon", "acceleration_source", "acceleration_cutoff",
+YAML_FIELDS = ("mode", "law", "implicit_horizon", "pressure_horizon", "acceleration_source", "acceleration_cutoff",
                "levant_lipschitz", "model_cutoff")
 POSITION_GAIN = {"siso": "alpha", "mimo": "alpha_1"}
+KNOB_UNITS = {"alpha": "m/s^3", "alpha_1": "m/s^3", "alpha_2": "Pa/s", "implicit_horizon": "s",
+              "pressure_horizon": "s", "acceleration_cutoff": "Hz", "levant_lipschitz": "m/s^3", "model_cutoff": "Hz"}
+# What --hold may name: epsilon and every knob refinement varies.
+HOLDABLE = ("epsilon", "alpha", "alpha_1", "alpha_2", "implicit_horizon", "pressure_horizon",
+            *SOURCE_CONSTANT.values())
 
 
 @dataclass(frozen=True)
@@ -107,14 +137,51 @@ class Candidate:
         c = self.controller
         names = [POSITION_GAIN[c.mode]] + (["alpha_2"] if c.mode == "mimo" else [])
         names += ["implicit_horizon"] if c.law == "implicit" else []
+        names += ["pressure_horizon"] if c.law == "implicit" and c.mode == "mimo" else []
         names += [SOURCE_CONSTANT[c.acceleration_source]] if c.acceleration_source in SOURCE_CONSTANT else []
         return tuple(names)
 
     def describe(self) -> str:
         """One line: law, source, epsilon and the knobs' values."""
         c = self.controller
-        knobs = ", ".join(f"{name} {getattr(c, name):.4g}" for name in self.knobs())
+        knobs = ", ".join(f"{name} {getattr(c, name):.4g} {KNOB_UNITS[name]}" for name in self.knobs())
         return f"{c.law}, {c.acceleration_source}, epsilon {self.epsilon * 1e3:.4g} ms, {knobs}"
+
+
+@dataclass(frozen=True)
+class PaperFigures:
+    """One controller on the paper's model: the means over its noise seeds."""
+
+    runs: int
+    diverged: int
+    max_error_m: float  # seed-mean max error
+    chattering_v: float  # seed-mean chattering (mean |du|)
+
+
+def paper_figures(rows: list[dict]) -> PaperFigures:
+    """The :class:`PaperFigures` of the paper-model runs' rows (at least one)."""
+    return PaperFigures(len(rows), sum(bool(r["diverged"]) for r in rows),
+                        float(np.mean([r["max_error_m"] for r in rows])),
+                        float(np.mean([r["chattering_v"] for r in rows])))
+
+
+@dataclass(frozen=True)
+class PaperTarget:
+    """The target on the paper's model: the paper's law's accuracy, ``ratio`` times less chattering."""
+
+    reference: PaperFigures  # the paper's law on the same seeds
+    ratio: float
+
+    @property
+    def max_chattering_v(self) -> float:
+        """V, the bound on a candidate's seed-mean chattering."""
+        return self.reference.chattering_v / self.ratio
+
+    def excess(self, f: PaperFigures) -> float:
+        """0 when ``f`` meets the target, else diverged runs plus the relative excesses (inf if not finite)."""
+        bound, ref = self.max_chattering_v, self.reference.max_error_m
+        total = (f.diverged + max(0.0, f.chattering_v - bound) / bound + max(0.0, f.max_error_m - ref) / ref)
+        return total if math.isfinite(total) else math.inf
 
 
 @dataclass(frozen=True)
@@ -125,12 +192,13 @@ class Score:
     ----------
     candidate : Candidate
     cost : float
-        m, the worst max error; infinite if a run diverged or the median
-        chattering exceeds the bound.
+        m, the worst max error of the bench runs; infinite if a constraint is violated.
     excess : float
-        Diverged runs plus the relative chattering excess (0 when feasible).
+        Diverged runs plus the relative excesses over the bounds (0 when feasible).
     summary : SetSummary or None
-        None if the candidate was refused.
+        Of the bench runs; None if the candidate was refused.
+    paper : PaperFigures or None
+        Its runs on the paper's model, if the search has a :class:`PaperTarget`.
     refused : str or None
         Why the controller refused the candidate's gain table.
     keys : tuple of str
@@ -141,6 +209,7 @@ class Score:
     cost: float
     excess: float
     summary: SetSummary | None = None
+    paper: PaperFigures | None = None
     refused: str | None = None
     keys: tuple[str, ...] = ()
 
@@ -149,18 +218,33 @@ class Score:
         return (self.refused is not None, self.cost, self.excess)
 
 
-def score(candidate: Candidate, rows: list[dict], max_chattering: float) -> Score:
-    """The cost of ``candidate`` from its runs' rows (see the module docstring), at least one."""
-    s = summarize(candidate.controller.mode, "screen", rows)
+def _set_of(row: dict) -> str:
+    """The set of a run's row: the middle of its label ``mode/set/i``."""
+    return row["label"].split("/")[1]
+
+
+def score(candidate: Candidate, rows: list[dict], max_chattering: float, target: PaperTarget | None = None) -> Score:
+    """The cost of ``candidate`` from its runs' rows (see the module docstring).
+
+    ``rows`` holds at least one bench run, and the paper-model runs when ``target`` is given.
+    """
+    bench = [r for r in rows if _set_of(r) != PAPER_SET]
+    s = summarize(candidate.controller.mode, "screen", bench)
     excess = s.diverged + max(0.0, s.median_chattering_v - max_chattering) / max_chattering
+    paper = None
+    if target is not None:
+        paper = paper_figures([r for r in rows if _set_of(r) == PAPER_SET])
+        excess += target.excess(paper)
     feasible = s.diverged == 0 and excess == 0.0 and math.isfinite(s.worst_max_error_m)
-    return Score(candidate, s.worst_max_error_m if feasible else math.inf, excess, s,
+    return Score(candidate, s.worst_max_error_m if feasible else math.inf, excess, s, paper,
                  keys=tuple(r["key"] for r in rows))
 
 
 def _table(epsilon: float) -> GainTable:
-    """The default preset's gain table with ``epsilon`` (s)."""
+    """The default preset's gain table with ``epsilon`` (s): the shipped file at the default epsilon."""
     p = PRESETS["default"]
+    if epsilon == p["epsilon"]:
+        return load_gain_table(config_file(DEFAULT_GAINS))
     return compute_gain_table(p["order"], p["Q"], p["t_F"], epsilon, P_F=p["P_F"], step=p["step"])
 
 
@@ -184,9 +268,10 @@ class Tables:
 
 
 def grid(mode: str, laws: tuple[str, ...], sources: tuple[str, ...], epsilons: tuple[float, ...],
-         gain_factors: tuple[float, ...]) -> list[Candidate]:
-    """Stage 1: every combination, in the order law, source, epsilon, gain factor."""
-    base = ControllerParams(mode=mode)
+         gain_factors: tuple[float, ...], base: ControllerParams | None = None) -> list[Candidate]:
+    """Stage 1: every combination, in the order law, source, epsilon, gain factor, around ``base``
+    (default ``ControllerParams()``; its mode is replaced by ``mode``)."""
+    base = replace(base or ControllerParams(), mode=mode)
     gain = POSITION_GAIN[mode]
     return [
         Candidate(eps, replace(base, law=law, acceleration_source=source, **{gain: factor * getattr(base, gain)}))
@@ -198,8 +283,10 @@ def _rounded(value: float, digits: int = 4) -> float:
     return float(f"{value:.{digits}g}")
 
 
-def refine(ranked: list[Candidate], count: int, rng: random.Random, seen: set[Candidate]) -> list[Candidate]:
-    """Stage 2: ``count`` new candidates around the first :data:`PARENTS` of ``ranked`` in turn.
+def refine(ranked: list[Candidate], count: int, rng: random.Random, seen: set[Candidate],
+           hold: tuple[str, ...] = ()) -> list[Candidate]:
+    """Stage 2: ``count`` new candidates around the first :data:`PARENTS` of ``ranked`` in turn,
+    the knobs (and ``"epsilon"``) named in ``hold`` kept at the parent's.
 
     Draws that repeat a candidate of ``seen`` (or of this stage) are drawn again,
     at most ``10 * count`` draws in all.
@@ -217,10 +304,11 @@ def refine(ranked: list[Candidate], count: int, rng: random.Random, seen: set[Ca
         def factor() -> float:
             return math.exp(rng.uniform(-math.log(SPREAD), math.log(SPREAD)))
 
-        epsilon = max(round(parent.epsilon * factor(), 4), T)
-        values = {name: _rounded(getattr(c, name) * factor()) for name in parent.knobs()}
-        if "implicit_horizon" in values:
-            values["implicit_horizon"] = max(values["implicit_horizon"], T)
+        epsilon = parent.epsilon if "epsilon" in hold else max(round(parent.epsilon * factor(), 4), T)
+        values = {name: _rounded(getattr(c, name) * factor()) for name in parent.knobs() if name not in hold}
+        for horizon in ("implicit_horizon", "pressure_horizon"):
+            if horizon in values:
+                values[horizon] = max(values[horizon], T)
         candidate = Candidate(epsilon, replace(c, **values))
         if candidate not in seen and epsilon < PRESETS["default"]["t_F"]:
             seen.add(candidate)
@@ -228,9 +316,16 @@ def refine(ranked: list[Candidate], count: int, rng: random.Random, seen: set[Ca
     return out
 
 
+def paper_runs(mode: str, seeds: int) -> list[tuple[str, object]]:
+    """``(label, plant)``: the ``paper`` preset with noise seeds 0 to ``seeds - 1`` (hosm-sim's)."""
+    base = plant_preset("paper", noise=True)
+    return [(f"{mode}/{PAPER_SET}/{i:03d}", replace(base, seed=i)) for i in range(seeds)]
+
+
 def evaluate(candidates: list[Candidate], runs: list[tuple[str, object]], engine: Engine, tables: Tables,
              max_chattering: float, results: ResultsFile | None = None, duration: float | None = None,
-             chunk: int = 40, known: dict | None = None) -> tuple[list[Score], dict[str, dict]]:
+             chunk: int = 40, known: dict | None = None,
+             target: PaperTarget | None = None) -> tuple[list[Score], dict[str, dict]]:
     """Score each candidate on ``runs`` ((label, plant) each), all in one engine workload.
 
     Returns the scores (in the order of ``candidates``) and every run's row by key.
@@ -248,7 +343,8 @@ def evaluate(candidates: list[Candidate], runs: list[tuple[str, object]], engine
         if c in refused:
             scores.append(Score(c, math.inf, math.inf, refused=refused[c]))
         else:
-            scores.append(score(c, [rows[key] for ch in chunks[c] for key, _, _ in ch.runs], max_chattering))
+            scores.append(score(c, [rows[key] for ch in chunks[c] for key, _, _ in ch.runs], max_chattering,
+                                target))
     return scores, rows
 
 
@@ -259,50 +355,107 @@ class TuneResult:
     scores: list[Score]  # every candidate evaluated on the reduced set, best first
     winner: Score  # its score on the reduced set
     finalists: list[Score]  # the FINALISTS best of the reduced set, scored on the full set, best first
-    verification: list[SetSummary]  # per set, then "all"
+    verification: list[SetSummary]  # of the bench runs, per set, then "all"
     verified_cost: float  # m, the cost on the full set
     table: GainTable | None
+    screen: list[str]  # labels of the screen's draws
+    target: PaperTarget | None  # the paper-model target, if any
+
+
+def _hardest(draws: list[tuple[str, object]], rows: dict[str, dict], keys: dict[str, str],
+             count: int) -> list[tuple[str, object]]:
+    """The ``count`` draws of largest max error (diverged or not finite first), in their order."""
+    def hardness(label: str) -> float:
+        r = rows[keys[label]]
+        return math.inf if r["diverged"] or not math.isfinite(r["max_error_m"]) else r["max_error_m"]
+
+    chosen = set(sorted((label for label, _ in draws), key=hardness, reverse=True)[:count])
+    return [(label, plant) for label, plant in draws if label in chosen]
 
 
 def tune(mode: str, run_set: RunSet, screen_draws: int, engine: Engine, *, laws=LAWS, sources=TUNABLE_SOURCES,
          epsilons=(0.02, 0.03, 0.05), gain_factors=(0.5, 1.0), refine_count: int = 16, seed: int = 1,
-         max_chattering: float | None = None, results: ResultsFile | None = None, duration: float | None = None,
+         max_chattering: float | None = None, base: ControllerParams | None = None, base_epsilon: float | None = None,
+         hold: tuple[str, ...] = (), screen: str = "hardest", paper_ratio: float = PAPER_RATIO,
+         paper_seeds: int = PAPER_SEEDS, results: ResultsFile | None = None, duration: float | None = None,
          chunk: int = 40) -> TuneResult:
-    """Search one mode's tuning (stages 1-3 of the module docstring) on ``engine`` (entered)."""
+    """Search one mode's tuning (stages 1-3 of the module docstring) on ``engine`` (entered).
+
+    ``base`` (default ``ControllerParams()``) with the table of ``base_epsilon``
+    (default the default preset's) is the grid's centre and the pilot of ``screen="hardest"``.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``--base`` if the controller refuses the base (with the hardest screen),
+        ``--paper-ratio`` if it refuses the paper's law.
+    """
     bound = MAX_CHATTERING[mode] if max_chattering is None else max_chattering
     tables = Tables()
+    base = replace(base or ControllerParams(), mode=mode)
     full = plant_runs(run_set, mode)
-    screen = plant_runs(replace(run_set, draws=min(screen_draws, run_set.draws)), mode)
-    candidates = grid(mode, laws, sources, epsilons, gain_factors)
-    scores, rows = evaluate(candidates, screen, engine, tables, bound, results, duration, chunk)
+    papers = paper_runs(mode, paper_seeds) if paper_ratio > 0 else []
+    rows: dict[str, dict] = {}
+    target = None
+    if papers:
+        reference = Candidate(PRESETS["default"]["epsilon"], replace(ControllerParams(mode=mode), **PAPER_LAW))
+        table, why = tables.get(reference)
+        if table is None:
+            raise ParameterError("--paper-ratio", f"the paper's law, its reference, is refused: {why}")
+        rows, _ = engine.run(make_chunks(Setup(reference.controller, table, duration), papers, chunk), results)
+        target = PaperTarget(paper_figures(list(rows.values())), paper_ratio)
+    draws = [(label, plant) for label, plant in full if label.split("/")[1] == "monte carlo"]
+    others = [(label, plant) for label, plant in full if label.split("/")[1] != "monte carlo"]
+    if screen == "hardest" and len(draws) > screen_draws:
+        pilot = Candidate(PRESETS["default"]["epsilon"] if base_epsilon is None else base_epsilon, base)
+        (p,), pilot_rows = evaluate([pilot], full, engine, tables, bound, results, duration, chunk)
+        if p.refused:
+            raise ParameterError("--base", f"the controller refuses it: {p.refused}")
+        rows.update(pilot_rows)
+        keys = {label: key for (label, _), key in zip(full, p.keys)}
+        chosen = _hardest(draws, rows, keys, screen_draws)
+    else:
+        chosen = draws[:screen_draws]
+    reduced = others + chosen + papers
+    candidates = grid(mode, laws, sources, epsilons, gain_factors, base)
+    scores, more_rows = evaluate(candidates, reduced, engine, tables, bound, results, duration, chunk, rows, target)
+    rows.update(more_rows)
     ranked = sorted(scores, key=Score.rank)
     more = refine([s.candidate for s in ranked if s.refused is None], refine_count, random.Random(seed),
-                  set(candidates))
+                  set(candidates), hold)
     if more:
-        extra, extra_rows = evaluate(more, screen, engine, tables, bound, results, duration, chunk)
+        extra, extra_rows = evaluate(more, reduced, engine, tables, bound, results, duration, chunk, rows, target)
         rows.update(extra_rows)
         ranked = sorted(scores + extra, key=Score.rank)
+    labels = [label for label, _ in chosen]
     finalists = [s for s in ranked if s.refused is None][:FINALISTS]
     if not finalists:
-        return TuneResult(ranked, ranked[0], [], [], math.inf, None)
-    verified, full_rows = evaluate([s.candidate for s in finalists], full, engine, tables, bound, results,
-                                   duration, chunk, known=rows)
+        return TuneResult(ranked, ranked[0], [], [], math.inf, None, labels, target)
+    verified, full_rows = evaluate([s.candidate for s in finalists], full + papers, engine, tables, bound, results,
+                                   duration, chunk, rows, target)
     verified = sorted(verified, key=Score.rank)
     v = verified[0]
     winner = next(s for s in finalists if s.candidate == v.candidate)
     table, _ = tables.get(v.candidate)
-    return TuneResult(ranked, winner, verified, summaries_by_set(mode, [full_rows[k] for k in v.keys]), v.cost,
-                      table)
-
+    bench_rows = [full_rows[k] for k in v.keys if _set_of(full_rows[k]) != PAPER_SET]
+    return TuneResult(ranked, winner, verified, summaries_by_set(mode, bench_rows), v.cost, table, labels, target)
 
 # --- tuning files ------------------------------------------------------------------------------------
 
-def write_tuning(out_dir, candidate: Candidate, table: GainTable, comment: str = "") -> tuple[Path, Path]:
-    """Write ``gains_tuned_<mode>.csv`` and ``tuning_<mode>.yaml`` (the controller node's parameters).
+def write_tuning(out_dir, candidate: Candidate, table: GainTable, comment: str = "") -> tuple[Path, ...]:
+    """Write ``tuning_<mode>.yaml`` (the controller node's parameters) and its gain table.
 
-    The YAML's ``gains_file`` is the CSV's file name when ``out_dir`` is the
-    package's config/ (where the controller looks up a bare name), else its
+    The table is ``gains_tuned_<mode>.csv`` beside it, or none when the
+    candidate's epsilon is the default preset's: the YAML then names the
+    shipped ``gains_default.csv`` (the table the search ran, :func:`_table`).
+    A written table is named by its file name when ``out_dir`` is the
+    package's config/ (where the controller looks up a bare name), else by its
     absolute path.
+
+    Returns
+    -------
+    tuple of Path
+        The files written: the table (if one), then the YAML.
 
     Raises
     ------
@@ -311,23 +464,25 @@ def write_tuning(out_dir, candidate: Candidate, table: GainTable, comment: str =
     """
     c = candidate.controller
     out = Path(out_dir)
+    shipped = candidate.epsilon == PRESETS["default"]["epsilon"]
     csv_path, yaml_path = out / f"gains_tuned_{c.mode}.csv", out / f"tuning_{c.mode}.yaml"
     gain_names = ("alpha",) if c.mode == "siso" else ("alpha_1", "alpha_2")
     in_config = out.resolve() == config_dir().resolve()
     params = {name: getattr(c, name) for name in YAML_FIELDS + gain_names}
-    params["gains_file"] = csv_path.name if in_config else str(csv_path.resolve())
+    params["gains_file"] = DEFAULT_GAINS if shipped else csv_path.name if in_config else str(csv_path.resolve())
     header = "".join(f"# {line}\n" for line in comment.splitlines())
     try:
         out.mkdir(parents=True, exist_ok=True)
-        save_gain_table(table, csv_path, disturbance_ratio=c.disturbance_ratio)
+        if not shipped:
+            save_gain_table(table, csv_path, disturbance_ratio=c.disturbance_ratio)
         with open(yaml_path, "w", encoding="utf-8") as f:
             f.write(header + yaml.safe_dump({"controller": {"ros__parameters": params}}, sort_keys=False))
     except OSError as exc:
         raise ParameterError("--out", f"cannot write {exc.filename or out}: {exc.strerror or exc}") from None
-    return csv_path, yaml_path
+    return (yaml_path,) if shipped else (csv_path, yaml_path)
 
 
-def read_tuning(path) -> tuple[ControllerParams, str]:
+def read_tuning(path, option: str = "--tuning") -> tuple[ControllerParams, str]:
     """The controller parameters and the gain table path of a controller parameter YAML.
 
     The ``controller: ros__parameters:`` section of the file; keys that are
@@ -338,24 +493,24 @@ def read_tuning(path) -> tuple[ControllerParams, str]:
     Raises
     ------
     ParameterError
-        Naming ``--tuning``: unreadable, not such a file, a bad value (named).
+        Naming ``option``: unreadable, not such a file, a bad value (named).
     """
     name = os.fspath(path)
     try:
         with open(name, encoding="utf-8") as f:
             doc = yaml.safe_load(f)
     except OSError as exc:
-        raise ParameterError("--tuning", f"cannot read {name}: {exc.strerror or exc}") from None
+        raise ParameterError(option, f"cannot read {name}: {exc.strerror or exc}") from None
     except yaml.YAMLError as exc:
-        raise ParameterError("--tuning", f"{name} is not YAML: {exc}") from None
+        raise ParameterError(option, f"{name} is not YAML: {exc}") from None
     params = doc.get("controller", {}).get("ros__parameters") if isinstance(doc, dict) else None
     if not isinstance(params, dict):
-        raise ParameterError("--tuning", f"{name} has no 'controller: ros__parameters:' section")
+        raise ParameterError(option, f"{name} has no 'controller: ros__parameters:' section")
     known = {f.name for f in fields(ControllerParams)}
     try:
         controller = ControllerParams(**{k: v for k, v in params.items() if k in known})
     except (ParameterError, TypeError) as exc:
-        raise ParameterError("--tuning", f"{name}: {exc}") from None
+        raise ParameterError(option, f"{name}: {exc}") from None
     gains = str(params.get("gains_file", "gains_default.csv"))
     if os.sep in gains and not os.path.isabs(gains):
         gains = os.path.join(os.path.dirname(os.path.abspath(name)), gains)
@@ -384,8 +539,17 @@ def build_parser() -> argparse.ArgumentParser:
                                  epilog="\n".join(__doc__.split("\n")[2:]))
     ap.add_argument("--mode", choices=("siso", "mimo", "both"), default="both", help="controller(s) to tune")
     add_run_set_arguments(ap, draws=200)
-    ap.add_argument("--screen-draws", type=int, default=8,
-                    help="draws of the reduced set candidates are compared on (with the corners; default 8)")
+    ap.add_argument("--screen-draws", type=int, default=16,
+                    help="draws of the reduced set candidates are compared on (with the corners; default 16)")
+    ap.add_argument("--screen", choices=SCREENS, default="hardest",
+                    help="which draws: those of the base's largest max errors (run on the full set first; "
+                    "the default) or the first ones")
+    ap.add_argument("--base", metavar="FILE",
+                    help="a tuning YAML (tuning_<mode>.yaml, config/hosm.yaml): the grid's centre and the "
+                    "screen's pilot, its table's epsilon the pilot's (default: the shipped defaults)")
+    ap.add_argument("--hold", default="",
+                    help=f"comma-separated knobs refinement keeps at the parent's: {', '.join(HOLDABLE)} "
+                    "(default none)")
     ap.add_argument("--laws", default=",".join(LAWS), help=f"laws of the grid (default {','.join(LAWS)})")
     ap.add_argument("--sources", default=",".join(TUNABLE_SOURCES),
                     help=f"acceleration sources of the grid (default {','.join(TUNABLE_SOURCES)})")
@@ -395,6 +559,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--refine", type=int, default=16, help="random refinement candidates (default 16)")
     ap.add_argument("--max-chattering", type=float, default=None,
                     help="V, bound on the median chattering (mean |du|) (default 2.0 SISO, 1.3 MIMO)")
+    ap.add_argument("--paper-ratio", type=float, default=PAPER_RATIO,
+                    help="on the paper's model, the paper's law's seed-mean chattering over the bound on a "
+                    f"candidate's, at no more seed-mean max error (default {PAPER_RATIO:g}; 0: no such bound)")
+    ap.add_argument("--paper-seeds", type=int, default=PAPER_SEEDS,
+                    help=f"noise seeds of the paper-model runs, 0 on (default {PAPER_SEEDS}, as "
+                    "hosm-sim --plant paper --seeds 16)")
     ap.add_argument("--out", default=str(config_dir()),
                     help="directory of gains_tuned_<mode>.csv and tuning_<mode>.yaml (default config/)")
     ap.add_argument("--bench-engine", action="store_true",
@@ -415,6 +585,21 @@ def _options(args) -> dict:
         raise ParameterError("--refine", f"must be >= 0, got {args.refine}")
     if args.max_chattering is not None and not args.max_chattering > 0:
         raise ParameterError("--max-chattering", f"must be > 0 V, got {args.max_chattering:g}")
+    if not (math.isfinite(args.paper_ratio) and args.paper_ratio >= 0):
+        raise ParameterError("--paper-ratio", f"must be >= 0 (0: none), got {args.paper_ratio:g}")
+    if args.paper_seeds < 1:
+        raise ParameterError("--paper-seeds", f"must be at least 1, got {args.paper_seeds}")
+    hold = tuple(h for h in args.hold.split(",") if h)
+    for name in hold:
+        if name not in HOLDABLE:
+            raise ParameterError("--hold", f"{name!r} is not one of {', '.join(HOLDABLE)}")
+    base, base_epsilon = None, None
+    if args.base:
+        base, gains = read_tuning(args.base, "--base")
+        try:
+            base_epsilon = load_gain_table(gains).epsilon
+        except (OSError, ValueError, HosmError) as exc:
+            raise ParameterError("--base", f"its gain table {gains}: {exc}") from None
     epsilons = _list("--epsilons", args.epsilons, float)
     t_F = PRESETS["default"]["t_F"]
     if max(epsilons) >= t_F:
@@ -422,7 +607,9 @@ def _options(args) -> dict:
     return {"laws": _list("--laws", args.laws, str, LAWS),
             "sources": _list("--sources", args.sources, str, TUNABLE_SOURCES),
             "epsilons": epsilons, "gain_factors": _list("--gain-factors", args.gain_factors, float),
-            "refine_count": args.refine, "seed": args.seed, "max_chattering": args.max_chattering}
+            "refine_count": args.refine, "seed": args.seed, "max_chattering": args.max_chattering,
+            "base": base, "base_epsilon": base_epsilon, "hold": hold, "screen": args.screen,
+            "paper_ratio": args.paper_ratio, "paper_seeds": args.paper_seeds}
 
 
 def _bench(args, modes, run_set, options) -> int:
@@ -432,7 +619,8 @@ def _bench(args, modes, run_set, options) -> int:
     tables, chunks = Tables(), []
     for mode in modes:
         screen = plant_runs(replace(run_set, draws=min(args.screen_draws, run_set.draws)), mode)
-        for c in grid(mode, options["laws"], options["sources"], options["epsilons"], options["gain_factors"]):
+        for c in grid(mode, options["laws"], options["sources"], options["epsilons"], options["gain_factors"],
+                      options["base"]):
             table, _ = tables.get(c)
             if table is not None:
                 chunks += make_chunks(Setup(c.controller, table, args.duration), screen, args.chunk)
@@ -452,30 +640,50 @@ def _bench(args, modes, run_set, options) -> int:
     return 0
 
 
-def _score_line(s: Score) -> str:
+def _paper_text(f: PaperFigures, target: PaperTarget) -> str:
+    """A candidate's figures on the paper's model and its chattering ratio to the paper's law."""
+    ratio = target.reference.chattering_v / f.chattering_v if f.chattering_v > 0 else math.inf
+    return f"paper model {f.max_error_m * 1e3:.3f} mm, {f.chattering_v:.2f} V ({ratio:.1f}x)"
+
+
+def _score_line(s: Score, target: PaperTarget | None) -> str:
     """A candidate's evaluated score, one line: cost, worst error, median chattering, divergences."""
     cost = f"{s.cost * 1e3:.3f} mm" if math.isfinite(s.cost) else "inf"
+    paper = f", {_paper_text(s.paper, target)}" if s.paper is not None else ""
     return (f"cost {cost:>10}, worst err {s.summary.worst_max_error_m * 1e3:.3f} mm, median chattering "
-            f"{s.summary.median_chattering_v:.2f} V, {s.summary.diverged} diverged: {s.candidate.describe()}")
+            f"{s.summary.median_chattering_v:.2f} V, {s.summary.diverged} diverged{paper}: {s.candidate.describe()}")
 
 
 def _score_dict(s: Score) -> dict:
     """A candidate and its score, for ``--json``."""
     return {"epsilon_s": s.candidate.epsilon, **s.candidate.controller.__dict__, "cost_m": s.cost,
-            "excess": s.excess, "refused": s.refused, "summary": s.summary.__dict__ if s.summary else None}
+            "excess": s.excess, "refused": s.refused, "summary": s.summary.__dict__ if s.summary else None,
+            "paper": s.paper.__dict__ if s.paper else None}
+
+
+def _cost_text(bound: float, target: PaperTarget | None) -> str:
+    """What the cost is, with the search's bounds."""
+    text = f"worst max error with median chattering <= {bound:g} V, no run diverged"
+    if target is not None:
+        ref = target.reference
+        text += (f", and on the paper's model ({ref.runs} seeds) mean max error <= {ref.max_error_m * 1e3:.3f} mm "
+                 f"and mean chattering <= {target.max_chattering_v:.2f} V (the paper's law's "
+                 f"{ref.chattering_v:.2f} V / {target.ratio:g})")
+    return text
 
 
 def _report(mode: str, result: TuneResult, bound: float, files) -> str:
-    lines = [f"hosm-tune: {mode}: {len(result.scores)} candidates, cost = worst max error with median "
-             f"chattering <= {bound:g} V and no run diverged"]
+    lines = [f"hosm-tune: {mode}: {len(result.scores)} candidates, cost = {_cost_text(bound, result.target)}",
+             f"screen: the corners and {len(result.screen)} draws: "
+             + ", ".join(label.split("/")[-1] for label in result.screen)]
     for i, s in enumerate(result.scores[:10]):
         if s.refused:
             lines.append(f"  {i + 1:>3}. refused: {s.candidate.describe()}")
         else:
-            lines.append(f"  {i + 1:>3}. {_score_line(s)}")
+            lines.append(f"  {i + 1:>3}. {_score_line(s, result.target)}")
     if result.finalists:
         lines.append(f"the {len(result.finalists)} best, on the full set:")
-        lines += [f"       {_score_line(s)}" for s in result.finalists]
+        lines += [f"       {_score_line(s, result.target)}" for s in result.finalists]
     w = result.winner
     lines.append(f"winner: {w.candidate.describe()}")
     if result.verification:
@@ -506,12 +714,14 @@ def main(argv: list[str] | None = None) -> int:
             bound = MAX_CHATTERING[mode] if args.max_chattering is None else args.max_chattering
             files = ()
             if math.isfinite(result.verified_cost):
+                final = next(s for s in result.finalists if s.candidate == result.winner.candidate)
+                paper = f"\n{_paper_text(final.paper, result.target)}" if final.paper else ""
                 comment = (f"hosm-tune: {result.winner.candidate.describe()}\n"
-                           f"cost (worst max error, median chattering <= {bound:g} V): "
+                           f"cost ({_cost_text(bound, result.target)}):\n"
                            f"{result.verified_cost * 1e3:.3f} mm over {result.verification[-1].runs} runs, "
                            f"plant {run_set.preset}, valve {run_set.valve_range[0]:g}-{run_set.valve_range[1]:g} Hz, "
                            f"delay {run_set.delay_range[0]}-{run_set.delay_range[1]} periods, "
-                           f"noise {'on' if run_set.noise else 'off'}")
+                           f"noise {'on' if run_set.noise else 'off'}{paper}")
                 files = write_tuning(args.out, result.winner.candidate, result.table, comment)
             else:
                 status = 1
@@ -527,6 +737,9 @@ def main(argv: list[str] | None = None) -> int:
             "finalists": [_score_dict(s) for s in r.finalists],
             "winner": {"epsilon_s": r.winner.candidate.epsilon, **r.winner.candidate.controller.__dict__},
             "verified_cost_m": r.verified_cost, "verification": [v.__dict__ for v in r.verification],
+            "screen": r.screen, "paper_target": None if r.target is None else {
+                "reference": r.target.reference.__dict__, "ratio": r.target.ratio,
+                "max_chattering_v": r.target.max_chattering_v},
             "files": [str(f) for f in files]} for mode, (r, _, files) in report.items()}))
     else:
         for mode, (result, bound, files) in report.items():
