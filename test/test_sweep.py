@@ -16,7 +16,9 @@ def test_table_has_the_metrics_per_set(capsys):
     assert sweep.main(SMALL) == 0
     out = capsys.readouterr().out
     c = ControllerParams()
-    assert "plant paper" in out and f"law {c.law}, acceleration {c.acceleration_source}" in out
+    # The header names every knob of the law and of the source, with its unit.
+    assert "plant paper" in out and (f"siso: implicit (h={c.implicit_horizon * 1e3:g} ms) law, alpha={c.alpha:g} "
+                                     f"m/s^3, acceleration model {c.model_cutoff:g} Hz, epsilon 30 ms") in out
     for head in ("runs", "diverged", "worst err", "median err", "chattering", "reversals", "travel"):
         assert head in out
     assert "siso  monte carlo" in out

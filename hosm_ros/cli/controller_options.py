@@ -88,7 +88,8 @@ def describe_controller(ctrl: ControllerParams) -> str:
     """One line: law, gains and acceleration source, as the tools' headers print them."""
     gains = (f"alpha={ctrl.alpha:g} m/s^3" if ctrl.mode == "siso" else
              f"alpha_1={ctrl.alpha_1:g} m/s^3, alpha_2={ctrl.alpha_2:g} Pa/s")
-    law = ctrl.law if ctrl.law == "explicit" else f"implicit (h={ctrl.implicit_horizon * 1e3:g} ms)"
+    law = ctrl.law if ctrl.law == "explicit" else f"implicit (h={ctrl.implicit_horizon * 1e3:g} ms" + (
+        f", h_2={ctrl.pressure_horizon * 1e3:g} ms)" if ctrl.mode == "mimo" else ")")
     source = ctrl.acceleration_source
     constant = {"filtered": f" {ctrl.acceleration_cutoff:g} Hz", "levant": f" L={ctrl.levant_lipschitz:g} m/s^3",
                 "model": f" {ctrl.model_cutoff:g} Hz"}.get(source, "")

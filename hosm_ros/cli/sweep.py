@@ -3,9 +3,13 @@
 Every run is the Figure 2 task with the controller tuned for the nominal plant
 and a true plant from the extended Table 1 (:mod:`hosm_ros.engine`): the 32
 corners of the five multipliers (mass, viscous and dry friction, phi, psi) at
-the hardest valve and delay of their ranges (bench: 50 Hz and 2 periods), and
+the plant preset's valve and delay (bench: 100 Hz and 1 period; with
+``--corners-at hardest`` the hardest of the ranges, 50 Hz and 2 periods), and
 ``--draws`` Monte Carlo draws of all seven parameters (bench: valve bandwidth
-uniform in 50-150 Hz, delay a uniform integer in 0-2 periods). The runs are
+uniform in 50-150 Hz, delay a uniform integer in 0-2 periods). As in
+``hosm-sim``, the controller's holdability check assumes the plant preset's
+valve and delay (``--paper-law`` on the bench is refused without ``--force``),
+a ``--tuning`` file's controller its own. The runs are
 chunks of :func:`hosm_ros.core.batch.simulate_batch` on the engine's
 scheduler (a Dask LocalCluster by default); ``--results FILE`` keeps each run
 as it completes, and the same command after a Ctrl-C resumes from it.
@@ -26,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 
 from ..core.control import ControllerParams
 from ..core.errors import HosmError, ParameterError
@@ -38,7 +41,7 @@ from ..engine import (
     table1_corners, table1_draws,
 )
 from . import json_text
-from .controller_options import OPTION_OF_FIELD, add_controller_arguments, controller_overrides
+from .controller_options import add_controller_arguments, controller_params, describe_controller
 from .sim import gains_path
 from .tune import read_tuning
 
@@ -88,16 +91,14 @@ def controllers_from_args(args: argparse.Namespace, preset: str = "bench") -> di
         other = sorted(set(tuned) - set(modes))
         if other:
             raise ParameterError("--tuning", f"{tuned[other[0]][2]} is for mode {other[0]}, not --mode {args.mode}")
-    overrides = controller_overrides(args)
     plant = plant_preset(preset)
-    untuned = {"valve_bandwidth": plant.valve_bandwidth, "loop_delay": plant.delay}
     out = {}
     for mode in modes:
-        base, gains, _ = tuned.get(mode, (replace(ControllerParams(mode=mode), **untuned), gains_path("default"), None))
-        try:
-            params = replace(base, **overrides)
-        except ParameterError as exc:
-            raise ParameterError(OPTION_OF_FIELD.get(exc.name, exc.name), exc.message) from None
+        if mode in tuned:
+            params, gains, _ = tuned[mode]
+            params = controller_params(args, mode, base=params)
+        else:
+            params, gains = controller_params(args, mode, plant), gains_path("default")
         out[mode] = (params, load_gain_table(gains_path(args.gains) if args.gains else gains))
     return out
 
@@ -150,10 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hosm-sweep: plant {run_set.preset}, valve {valve[0]:g}-{valve[1]:g} Hz, delay {delay[0]}-{delay[1]} "
               f"periods, noise {'on' if run_set.noise else 'off'}, seed {run_set.seed}")
         for mode, (params, table) in controllers.items():
-            print(f"  {mode}: law {params.law}, acceleration {params.acceleration_source}, "
-                  f"epsilon {table.epsilon * 1e3:g} ms, "
-                  + (f"alpha {params.alpha:g} m/s^3" if mode == "siso" else
-                     f"alpha_1 {params.alpha_1:g} m/s^3, alpha_2 {params.alpha_2:g} Pa/s"))
+            print(f"  {mode}: {describe_controller(params)}, epsilon {table.epsilon * 1e3:g} ms")
         print(format_summary(summaries))
     return 1 if any(s.diverged for s in summaries) else 0
 
