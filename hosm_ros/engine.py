@@ -60,7 +60,7 @@ from .core.plant import BENCH_RANGES, PLANT_PRESETS, SEED_MAX, TABLE1, PlantPara
 from .core.trajectory import Trajectory
 
 __all__ = [
-    "Setup", "Chunk", "ChunkError", "Engine", "ResultsFile", "Progress", "RunSet", "SetSummary",
+    "Setup", "Chunk", "Engine", "ResultsFile", "Progress", "RunSet", "SetSummary",
     "table1_corners", "table1_draws", "extended_draws", "plant_runs", "make_chunks", "evaluate_chunk",
     "run_key", "check_scheduler", "summarize", "summaries_by_set", "format_summary", "bench_engine", "add_engine_arguments", "add_run_set_arguments",
     "engine_from_args", "run_set_from_args", "parse_range", "default_ranges", "interrupted",
@@ -279,27 +279,18 @@ def make_chunks(setup: Setup, runs: Sequence[tuple[str, PlantParams]], size: int
     return [Chunk(setup, tuple(keyed[a:b])) for a, b in zip(bounds, bounds[1:])]
 
 
-class ChunkError(ParameterError):
-    """A :class:`ParameterError` raised in a worker, in a form that pickles back to the client."""
-
-    def __reduce__(self):
-        return ChunkError, (self.name, self.message)
-
-
 def evaluate_chunk(chunk: Chunk) -> list[dict]:
     """Simulate a chunk: one row per run, ``{"key", "label", **metrics}``, in the chunk's order.
 
     Raises
     ------
-    ChunkError
-        What the batch refuses (a gain table the controller cannot hold, ...), named.
+    ParameterError
+        What the batch refuses (a gain table the controller cannot hold, ...), named;
+        it pickles back to the client.
     """
     s = chunk.setup
-    try:
-        result = simulate_batch([plant for _, _, plant in chunk.runs], s.controller, s.table, Trajectory(),
-                                duration=s.duration)
-    except ParameterError as exc:
-        raise ChunkError(exc.name, exc.message) from None
+    result = simulate_batch([plant for _, _, plant in chunk.runs], s.controller, s.table, Trajectory(),
+                            duration=s.duration)
     return [{"key": key, "label": label, **m.to_dict()} for (key, label, _), m in zip(chunk.runs, result.metrics)]
 
 

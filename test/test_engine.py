@@ -51,6 +51,17 @@ def test_chunks_cover_the_runs_once_with_distinct_keys(chunks):
     assert [label for _, label, _ in runs] == [f"siso/monte carlo/{i:03d}" for i in range(5)]
 
 
+@pytest.mark.parametrize("scheduler", ["processes", "local"])
+def test_a_workers_refusal_reaches_the_client_naming_the_parameter(setup, scheduler):
+    """simulate_batch refuses a negative duration in the worker; the client gets that
+    ParameterError, name and message, back through pickle (Dask's and the pool's)."""
+    bad = make_chunks(replace(setup, duration=-1.0), plant_runs(RUN_SET, "siso")[:1])
+    with Engine(scheduler, workers=1, progress=False) as engine:
+        with pytest.raises(ParameterError, match="^duration: ") as caught:
+            engine.run(bad)
+    assert caught.value.name == "duration" and "-1" in caught.value.message
+
+
 def test_key_changes_with_what_the_run_depends_on(setup):
     label, plant = plant_runs(RUN_SET, "siso")[0]
     key = make_chunks(setup, [(label, plant)])[0].runs[0][0]

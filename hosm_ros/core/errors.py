@@ -28,6 +28,11 @@ class ParameterError(HosmError, ValueError):
         self.message = message
         super().__init__(f"{name}: {message}")
 
+    def __reduce__(self):
+        # Exception pickles as type(self)(*self.args), one argument here: a worker's
+        # ParameterError (a Dask or process-pool task) would not come back to the client.
+        return type(self), (self.name, self.message)
+
 
 def check_finite(name: str, value: float) -> float:
     """Return ``float(value)``; raise :class:`ParameterError` if it is not finite."""
