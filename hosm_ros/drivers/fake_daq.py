@@ -55,7 +55,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import signal
 import sys
 import time
@@ -68,8 +67,9 @@ from hosm_ros.drivers.calibration import Calibration, load_calibration
 from hosm_ros.drivers.udp import DaqSocket, RawCommand, RawSample
 from hosm_ros.cli.plant_options import add_plant_arguments, plant_params
 from hosm_ros.paths import config_file
+from hosm_ros.scheduling import set_realtime
 
-__all__ = ["main", "build_parser", "FakeDaq", "DaqStats", "set_realtime_priority"]
+__all__ = ["main", "build_parser", "FakeDaq", "DaqStats"]
 
 ADDRESS = "127.0.0.1"  # the fake DAQ never leaves the loopback interface
 DEFAULT_PORT = 61100  # UDP, commands in (hardware_driver's daq_port)
@@ -348,22 +348,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def set_realtime_priority(priority: int) -> str | None:
-    """``SCHED_FIFO`` ``priority`` for this (single-threaded) process; None, or why it failed.
-
-    The ROS-free twin of :func:`hosm_ros.nodes.spinning.set_realtime` (priority only).
-    """
-    if priority <= 0:
-        return None
-    if not hasattr(os, "sched_setscheduler"):
-        return "SCHED_FIFO is not available on this system"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, ValueError) as exc:
-        return f"cannot set SCHED_FIFO priority {priority}: {exc}"
-    return None
-
-
 def _plant_params(args: argparse.Namespace) -> PlantParams:
     if not 0 <= args.realtime_priority <= 98:
         raise ParameterError("--realtime-priority", f"must be in [0, 98], got {args.realtime_priority}")
@@ -412,9 +396,8 @@ def main(argv: list[str] | None = None) -> int:
         daq.stop()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    error = set_realtime_priority(args.realtime_priority)
-    if error is not None:
-        print(f"fake_daq: {error}; running with normal scheduling", file=sys.stderr, flush=True)
+    for problem in set_realtime(args.realtime_priority):
+        print(f"fake_daq: {problem}", file=sys.stderr, flush=True)
     print(f"fake_daq: plant {params.mass:g} kg, noise {args.noise}, seed {args.seed}, "
           f"T = {params.sampling_period:g} s; "
           f"calibration {path}; commands on {ADDRESS}:{args.port}, samples to {ADDRESS}:{args.driver_port}",

@@ -1,0 +1,83 @@
+"""Process scheduling for the real-time loops, ROS-free: ``SCHED_FIFO`` priority, CPU
+affinity and memory locking of every thread of the process.
+
+The nodes apply it from their ``REALTIME_SPECS`` parameters
+(:func:`hosm_ros.nodes.spinning.apply_realtime`), ``fake_daq`` from its options.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+from hosm_ros.core.errors import ParameterError
+
+__all__ = ["parse_cpu_list", "set_realtime"]
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+
+
+def parse_cpu_list(text: str) -> set[int]:
+    """CPUs of ``text`` in taskset's list format (``'0,2-3'``); empty: none given.
+
+    Raises
+    ------
+    ParameterError
+        ``cpu_affinity``, naming the part it cannot read or a CPU this machine lacks.
+    """
+    cpus: set[int] = set()
+    available = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        lo, _, hi = part.partition("-")
+        try:
+            first, last = int(lo), int(hi or lo)
+        except ValueError:
+            raise ParameterError("cpu_affinity", f"cannot read {part!r} of {text!r} (expected e.g. '1', "
+                                                 f"'0,2' or '0-3')") from None
+        if first < 0 or last < first:
+            raise ParameterError("cpu_affinity", f"{part!r} of {text!r} is not a range of CPU numbers")
+        cpus.update(range(first, last + 1))
+    if cpus - available:
+        raise ParameterError("cpu_affinity", f"{text!r} names CPU(s) {sorted(cpus - available)} this process "
+                                             f"cannot run on (it may use {sorted(available)})")
+    return cpus
+
+
+def set_realtime(priority: int, cpus: set[int] | None = None, lock_memory: bool = False) -> list[str]:
+    """Lock the memory, pin to ``cpus`` and put on ``SCHED_FIFO`` ``priority`` every thread of
+    this process (the middleware's too); what could not be done, for the caller to log.
+
+    For the real-time loop on a busy machine: a woken normal-priority process may
+    wait several milliseconds for a core, a FIFO one does not (ros2_control's
+    controller_manager does the same). Only for loops that sleep most of the time;
+    the kernel's RT throttling (95 % by default) keeps the machine usable anyway.
+    Each thread is set (``/proc/self/task``), so threads the middleware started with
+    the participant are covered; those it starts later inherit policy, priority and
+    affinity from the thread that creates them (``pthread_create``'s default
+    ``PTHREAD_INHERIT_SCHED``; Fast DDS 2.14 leaves its ``ThreadSettings`` at -1,
+    "do not change", unless an XML profile sets them: ``src/cpp/utils/threading``).
+    ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault on a page swapped out or
+    not yet touched in the loop. ``priority`` 0 and no ``cpus``: nothing to do.
+    """
+    problems = []
+    if lock_memory:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+            problems.append(f"cannot lock the memory (mlockall): {os.strerror(ctypes.get_errno())}")
+    tids = [int(tid) for tid in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+    if cpus:
+        try:
+            for tid in tids:
+                os.sched_setaffinity(tid, cpus)
+        except OSError as exc:
+            problems.append(f"cannot pin to CPU(s) {sorted(cpus)}: {exc}")
+    if priority > 0:
+        if not hasattr(os, "sched_setscheduler"):
+            problems.append("SCHED_FIFO is not available on this system")
+        else:
+            try:
+                for tid in tids:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            except OSError as exc:
+                problems.append(f"cannot set SCHED_FIFO priority {priority}: {exc}; running with normal scheduling")
+    return problems
