@@ -80,6 +80,7 @@ from .bag.reader import (
     BagReadError,
     _first_by_sample,
     bag_topics,
+    decoder_factory,
     read_bag,
     read_metadata,
     sample_from_cdr,
@@ -380,9 +381,7 @@ class _DecodeEstimate:
 
     @staticmethod
     def seconds(scan: McapScan, counts: dict[int, int], raw: dict[str, "_Raw"]) -> float:
-        from mcap_ros2.decoder import DecoderFactory
-
-        factory = DecoderFactory()
+        factory = decoder_factory()
         total = 0.0
         for channel in scan.channels.values():
             r = raw.get(channel.topic)
@@ -550,10 +549,8 @@ def _decode_all(scan: McapScan, r: _Raw | None, topic: str) -> list:
     """Decode the kept raw messages of ``topic`` (mcap_ros2, from the stored schema)."""
     if r is None or not r.data:
         return []
-    from mcap_ros2.decoder import DecoderFactory
-
     channel = next(ch for ch in scan.channels.values() if ch.topic == topic)
-    decode = DecoderFactory().decoder_for(channel.message_encoding, scan.schemas.get(channel.schema_id))
+    decode = decoder_factory().decoder_for(channel.message_encoding, scan.schemas.get(channel.schema_id))
     return [decode(d) for d in r.data]
 
 
@@ -773,14 +770,12 @@ def export_csv(path: str | os.PathLike, directory: str | os.PathLike,
     Rows in receive-time order. Reads the closed chunks of an incomplete file. Returns
     the files written and the topics left out (no ``ros2msg``/``cdr`` decoder), with why.
     """
-    from mcap_ros2.decoder import DecoderFactory
-
     files = _bag_paths(path)
     out_dir = Path(directory)
     out_dir.mkdir(parents=True, exist_ok=True)
     wanted = None if topics is None else set(topics)
     scan = _BagScan(files) if is_bag_directory(path) else McapScan(files[0], salvage=False)
-    factory = DecoderFactory()
+    factory = decoder_factory()
     decoders: dict[int, Any] = {}
     rows: dict[str, list[tuple[int, int, dict]]] = {}
     left_out: dict[str, str] = {}

@@ -90,7 +90,7 @@ def _domain_nodes() -> dict[int, str]:
         except OSError:  # gone meanwhile, or not ours to read
             continue
         names = {os.path.basename(a) for a in argv[:3]}
-        if names & _NODE_EXECUTABLES or argv[1:3] in (['ros2', 'launch'], ['ros2', 'run']) or (
+        if names & _NODE_EXECUTABLES or (
                 len(argv) > 2 and os.path.basename(argv[1]) == 'ros2' and argv[2] in ('launch', 'run')):
             found[int(entry)] = ' '.join(argv)[:200]
     return found

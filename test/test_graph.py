@@ -19,7 +19,6 @@ Each run prints the simulator's summary (speed, command counts, latencies).
 from __future__ import annotations
 
 import json
-import math
 import re
 import signal
 import subprocess
@@ -41,41 +40,15 @@ from hosm_ros.core.gains import load_gain_table  # noqa: E402
 from hosm_ros.core.plant import plant_preset  # noqa: E402
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
+from realtime_runs import REALTIME_MAX_ERROR, require_held_loop, same_metric  # noqa: E402
 
 BIN = Path(sys.executable).parent
 T = 1e-3  # s, the sampling period of config/hosm.yaml
 SEED = 3
 LOCKSTEP_TIMEOUT = 900  # s: 6049 samples; about 1000 samples/s on an idle 2-core machine
 REALTIME_DURATION = 3.0  # s
-REALTIME_MAX_ERROR = 5e-3  # m, loose: the loop runs on a general-purpose kernel
 REALTIME_ANSWERED = 0.8  # share of the samples with a recorded answer (in period or late)
-REALTIME_SKIPPED = 0.05  # above this share of overruns the machine, not the code, is judged
-REALTIME_IN_PERIOD = 0.9  # share of commands in period below which tracking is not judged
 
-
-def require_held_loop(figures: str, *, skipped: float, in_period: float, watchdog_trips: int) -> None:
-    """Skip the tracking judgment of a real-time run the machine did not let the loop hold.
-
-    What the nodes guarantee whatever the machine (finite, bounded commands, the run's
-    length, the answered share) is asserted before this; tracking is judged only where
-    the loop had its schedule. ``skipped`` is the share of samples the driver side
-    skipped as overruns, ``in_period`` the share of commands in period (both 0-1),
-    ``watchdog_trips`` the driver side's count.
-    """
-    if skipped > REALTIME_SKIPPED:
-        # The simulator itself could not keep its 1 kHz schedule: the machine is short of
-        # CPU (other loads, or a host stealing the vCPUs), which no node can make up for.
-        pytest.skip("this machine cannot hold 1 kHz now: " + figures)
-    if in_period < REALTIME_IN_PERIOD:
-        # A command later than one period acts a period late; off-line the loop tolerates
-        # every command one or two periods late (hosm-sim --seeds 16 --delay 2: 0.347 mm on
-        # average, 1.05 mm at worst) and not three.
-        pytest.skip("too few commands in period on this machine to judge tracking: " + figures)
-    if watchdog_trips:
-        # A trip is 5 ms or more without a command, then 0 V: the loop was open, beyond the
-        # two late periods it tolerates, because a process stalled (one CI run: 4 trips
-        # beside a 47 ms overrun of the simulator, 96 % in period, 7.6 mm).
-        pytest.skip(f"the machine's stalls opened the loop ({watchdog_trips} watchdog trips): " + figures)
 
 pytestmark = pytest.mark.slow
 
@@ -98,12 +71,6 @@ def _run(name: str, *args: str, env: dict) -> str:
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     return proc.stdout
-
-
-def _same(a: float, b: float) -> bool:
-    if isinstance(a, float) and math.isnan(a):
-        return isinstance(b, float) and math.isnan(b)
-    return a == b or (isinstance(a, float) and math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0))
 
 
 @pytest.mark.parametrize("mode", ["siso", "mimo"])
@@ -130,7 +97,7 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     printed = json.loads(_run("hosm-sim", "--mode", mode, "--seed", str(SEED), "--json", env=ros_env))
     keys = [k for k in printed if k != "settings"]
     assert len(keys) >= 10, keys
-    different = {k: (analyzed.get(k), printed[k]) for k in keys if not _same(analyzed.get(k), printed[k])}
+    different = {k: (analyzed.get(k), printed[k]) for k in keys if not same_metric(analyzed.get(k), printed[k])}
     assert not different, different
     # The run's settings, from the bag's MCAP metadata: every node parameter and the table.
     settings = analyzed["settings"]

@@ -54,7 +54,7 @@ from hosm_ros.core.gains import load_gain_table  # noqa: E402
 from hosm_ros.core.nominal import fit_nominal_model  # noqa: E402
 from hosm_ros.core.plant import PlantParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
-from test_graph import REALTIME_MAX_ERROR, _same, require_held_loop  # noqa: E402
+from realtime_runs import REALTIME_MAX_ERROR, require_held_loop, same_metric  # noqa: E402
 from test_packaging import colcon_build  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -605,7 +605,7 @@ def _check_lockstep(env, tmp_path: Path, sim_metrics: dict) -> None:
     assert len(bags) == 1, done.stdout[-4000:]
     analyzed = _analyze(env, bags[0])
     keys = [k for k in sim_metrics if k != "settings"]
-    different = {k: (analyzed.get(k), sim_metrics[k]) for k in keys if not _same(analyzed.get(k), sim_metrics[k])}
+    different = {k: (analyzed.get(k), sim_metrics[k]) for k in keys if not same_metric(analyzed.get(k), sim_metrics[k])}
     assert not different, different
 
 

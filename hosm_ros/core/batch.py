@@ -430,7 +430,7 @@ class _BatchController:
         self.source = params.acceleration_source
         self.filter_gain = ctrl.filter_gain
         self.model_gains = ctrl.model_gains
-        self.levant_k = ctrl._levant_k  # (lambda_0 L m/s^3, lambda_1 L^(1/2) m^(1/2)/s^(3/2))
+        self.levant_gains = ctrl.levant_gains  # (lambda_0 L m/s^3, lambda_1 L^(1/2) m^(1/2)/s^(3/2))
         self.truth = self.source == "truth"
         self.implicit = ctrl.implicit
         self.lambda_0 = tuple(float(g) for g in table.lambda_0)
@@ -472,7 +472,7 @@ class _BatchController:
                 e = z0 - velocity
                 s = np.where(e == 0.0, 0.0, _sign(e))
                 interval = t[k] - t[k - 1]
-                k0, k1 = self.levant_k
+                k0, k1 = self.levant_gains
                 self.z = (z0 + interval * (z1 - k1 * np.sqrt(np.abs(e)) * s), z1 - interval * k0 * s)
             self.accel = self.z[1]
             return self.accel

@@ -267,9 +267,10 @@ class SlidingModeController:
         wm = 2.0 * math.pi * params.model_cutoff
         self.model_gains = (2.0 * wm, wm * wm)  # "model"'s observer, (s + w_m)^2: 1/s, 1/s^2
         self.implicit = params.law == "implicit"
-        # Levant's differentiator gains, lambda_i L^(1/(i+1)) (Levant 2003, eq (9)).
+        # Levant's differentiator gains, lambda_i L^(1/(i+1)) (Levant 2003, eq (9)): lambda_0 L m/s^3,
+        # lambda_1 L^(1/2) m^(1/2)/s^(3/2).
         lam0, lam1 = LEVANT_LAMBDA
-        self._levant_k = (lam0 * params.levant_lipschitz, lam1 * math.sqrt(params.levant_lipschitz))
+        self.levant_gains = (lam0 * params.levant_lipschitz, lam1 * math.sqrt(params.levant_lipschitz))
         # Steps (i) and (iii) of the algorithm use fixed rows: as floats, once.
         self._lambda_0 = tuple(float(g) for g in table.lambda_0)
         self._lambda_end = tuple(float(g) for g in table.lambda_F_eps)
@@ -363,7 +364,7 @@ class SlidingModeController:
             else:
                 z0, z1 = self._z
                 e = z0 - velocity
-                k0, k1 = self._levant_k
+                k0, k1 = self.levant_gains
                 s = _sign(e) if e != 0.0 else 0.0
                 self._z = (z0 + interval * (z1 - k1 * math.sqrt(abs(e)) * s), z1 - interval * k0 * s)
             self._accel = self._z[1]
