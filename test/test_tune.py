@@ -96,6 +96,28 @@ def test_the_winner_is_the_finalist_best_on_the_full_set(tmp_path, capsys):
     assert "the 4 best, on the full set:" in out
 
 
+def test_both_modes_are_searched_jointly_for_the_smallest_share_of_the_papers_figures(tmp_path, capsys):
+    """--mode both: each point of the grid is one epsilon and gain factor for both modes; the
+    winner minimizes the larger of SISO's worst error over 1.38 mm and MIMO's over 1.84 mm."""
+    argv = [a if a != "siso" else "both" for a in TINY]
+    argv += ["--epsilons", "0.05,0.08", "--gain-factors", "0.5,1", "--max-chattering", "100", "--out", str(tmp_path)]
+    assert tune.main(argv) == 0
+    out = capsys.readouterr().out
+    c = ControllerParams()
+    cost = {}
+    for eps in (0.05, 0.08):
+        for f in (0.5, 1.0):
+            mimo = max(m.max_error_m for m in direct_metrics(eps, EXPLICIT(mode="mimo", alpha_1=f * c.alpha_1),
+                                                              tiny_draws(2)))
+            cost[eps, f] = max(direct_cost(eps, f * c.alpha) / 1.38e-3, mimo / 1.84e-3)
+    (eps, f), best = min(cost.items(), key=lambda item: item[1])
+    siso, mimo = (yaml.safe_load((tmp_path / f"tuning_{m}.yaml").read_text())["controller"]["ros__parameters"]
+                  for m in ("siso", "mimo"))
+    assert (siso["alpha"], mimo["alpha_1"]) == (f * c.alpha, f * c.alpha_1)
+    assert load_gain_table(siso["gains_file"]).epsilon == load_gain_table(mimo["gains_file"]).epsilon == eps
+    assert f"verification on the full set: cost {best:.3f}" in out
+
+
 def test_yaml_names_are_controller_node_parameters(tmp_path):
     from hosm_ros.nodes.controller import SPECS
 
@@ -164,12 +186,12 @@ def test_the_hardest_screen_is_the_draws_of_the_bases_largest_errors(tmp_path, c
 
 
 def test_held_knobs_stay_at_the_parents():
-    parents = tune.grid("mimo", ("implicit",), ("model",), (0.03, 0.05), (1.0,))
+    parents = [(c,) for c in tune.grid("mimo", ("implicit",), ("model",), (0.03, 0.05), (1.0,))]
     hold = ("epsilon", "implicit_horizon", "model_cutoff")
     out = tune.refine(parents, 8, random.Random(2), set(parents), hold)
     assert len(out) == 8
-    for c in out:
-        parent = next(p for p in parents if p.epsilon == c.epsilon)
+    for (c,) in out:
+        (parent,) = next(p for p in parents if p[0].epsilon == c.epsilon)
         assert all(getattr(c.controller, n) == getattr(parent.controller, n) for n in hold[1:])
         assert any(getattr(c.controller, n) != getattr(parent.controller, n)
                    for n in ("alpha_1", "alpha_2", "pressure_horizon"))
@@ -182,18 +204,34 @@ def test_no_feasible_candidate_writes_nothing_and_exits_1(tmp_path, capsys):
 
 
 def test_refinement_is_deterministic_from_the_seed_and_stays_in_range():
-    parents = tune.grid("mimo", ("implicit",), ("levant", "derivative"), (0.03,), (1.0,))
+    parents = [(c,) for c in tune.grid("mimo", ("implicit",), ("levant", "derivative"), (0.03,), (1.0,))]
     a = tune.refine(parents, 8, random.Random(4), set(parents))
     assert a == tune.refine(parents, 8, random.Random(4), set(parents))
     assert a != tune.refine(parents, 8, random.Random(5), set(parents))
     assert len(a) == 8 and not set(a) & set(parents)
-    for c in a:
-        ref = parents[0] if c.controller.acceleration_source == "levant" else parents[1]
+    for (c,) in a:
+        (ref,) = parents[0] if c.controller.acceleration_source == "levant" else parents[1]
         assert c.controller.sampling_period <= c.epsilon <= 0.03 * tune.SPREAD + 1e-4
         for name in ref.knobs():
             ratio = getattr(c.controller, name) / getattr(ref.controller, name)
             assert 1 / tune.SPREAD - 1e-3 <= ratio <= tune.SPREAD + 1e-3
         assert c.controller.implicit_horizon >= c.controller.sampling_period
+
+
+def test_a_joint_refinement_gives_both_modes_the_same_shared_knobs():
+    """Both modes' controllers read one implicit_horizon and one model_cutoff: a joint draws
+    them once, and each mode's own gains apart."""
+    parents = list(zip(*(tune.grid(m, ("implicit",), ("model",), (0.03,), (0.5, 1.0)) for m in ("siso", "mimo"))))
+    out = tune.refine(parents, 8, random.Random(3), set(parents))
+    assert len(out) == 8
+    for siso, mimo in out:
+        assert siso.controller.mode == "siso" and mimo.controller.mode == "mimo" and siso.epsilon == mimo.epsilon
+        for name in tune.SHARED_KNOBS + ("law", "acceleration_source"):
+            assert getattr(siso.controller, name) == getattr(mimo.controller, name), name
+        parent = next(p for p in parents if p[0].controller.alpha / siso.controller.alpha < tune.SPREAD + 1e-3
+                      and siso.controller.alpha / p[0].controller.alpha < tune.SPREAD + 1e-3)
+        assert siso.controller.alpha_1 == parent[0].controller.alpha_1  # a MIMO gain: not SISO's to vary
+    assert len({(s.controller.alpha / p.controller.alpha) for (s, p) in out}) > 1
 
 
 def test_cost_is_worst_error_under_the_bound_and_infinite_above():
@@ -242,3 +280,4 @@ def test_bad_option_exits_2_naming_it(argv, name, capsys):
     assert tune.main(argv) == 2
     err = capsys.readouterr().err
     assert f"hosm-tune: error: {name}" in err and "Traceback" not in err
+

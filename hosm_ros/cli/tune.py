@@ -2,10 +2,18 @@
 
 What is searched, per mode: epsilon (a gain table of the default preset's Q
 and t_F per candidate), the position gain (alpha SISO, alpha_1 MIMO) and, in
-refinement, alpha_2 (MIMO), the law (explicit or implicit) and its
-implicit_horizon, the acceleration source and its constant
+refinement, alpha_2 and pressure_horizon (MIMO), the law (explicit or
+implicit) and its implicit_horizon, the acceleration source and its constant
 (acceleration_cutoff of ``filtered``, levant_lipschitz of ``levant``,
 model_cutoff of ``model``; ``derivative`` has none).
+
+``--mode both`` searches both modes jointly: the controller has one
+implicit_horizon, one observer and one source for both, so each point of the
+search is a SISO and a MIMO candidate with the same epsilon, law, source and
+shared knobs (:data:`SHARED_KNOBS`), and its own gains each. Tuned apart, the
+modes want different shared knobs (around the shipped tuning: SISO a 21 ms
+horizon and an 88 Hz observer, MIMO, 5x quieter, 14 ms and 58 Hz; each
+loses the other's target there), and no default could be both.
 
 The plants: the extended Table 1 of :mod:`hosm_ros.engine` for the stated
 ``--valve-range``, ``--delay-range`` and ``--noise`` (corners at the preset's
@@ -24,9 +32,12 @@ The cost, minimized: the worst max error over the runs (m), provided
   divided by the ratio (4 by default; 0 leaves this out). The paper's law is
   run on the same seeds in the same run;
 
-otherwise infinite. Among infinite costs the candidate that violates least
-ranks first (diverged runs plus the relative excesses), so that a search with
-no feasible candidate still says which came closest.
+otherwise infinite. A joint search's cost is the larger of each mode's cost
+over its paper's bench figure (SISO 1.38 mm, MIMO 1.84 mm: below 1, both are
+within the paper's bench), infinite if either is. Among infinite costs the
+candidate that violates least ranks first (diverged runs plus the relative
+excesses), so that a search with no feasible candidate still says which came
+closest.
 
 The search, deterministic from ``--seed``:
 
@@ -41,9 +52,10 @@ The search, deterministic from ``--seed``:
    [1/1.5, 1.5] (epsilon to 0.1 ms, the others to 4 significant digits;
    epsilon and the horizons at least one period);
 3. verification: the :data:`FINALISTS` best of the reduced set on the full set; the
-   winner is the one of lowest cost there. (Eight draws do not show every hard plant:
-   around the shipped tuning, the best SISO candidate of the reduced set, 0.64 mm there,
-   diverged on 2 of the 200 draws, and the best MIMO one went from 1.17 to 1.87 mm.)
+   winner is the one of lowest cost there. (The first eight draws did not show every
+   hard plant: around the 18 ms / 80 Hz tuning, the best SISO candidate of such a
+   screen, 0.64 mm there, diverged on 2 of the 200 draws, and the best MIMO one went
+   from 1.17 to 1.87 mm; hence the hardest screen.)
 
 Stages 1 and 2 evaluate each candidate on a reduced set, the screen: the
 corners and ``--screen-draws`` draws of the full set (runs the verification
@@ -66,9 +78,10 @@ shortest); it tunes nothing.
 
 Example::
 
-    hosm-tune --mode siso                       # bench plant, 50-150 Hz, 0-2 periods, noise on
+    hosm-tune                                   # both modes jointly: bench plant, 50-150 Hz, 0-2 periods
+    hosm-tune --mode siso                       # SISO alone
     hosm-tune --mode mimo --valve-range 80,150 --delay-range 1 --results mimo-tune.jsonl
-    hosm-tune --mode mimo --base config/tuning_siso.yaml --hold epsilon,implicit_horizon,model_cutoff
+    hosm-tune --base config/tuning_mimo.yaml --hold epsilon --refine 32   # around a tuning file
     hosm-tune --bench-engine --duration 1
 """
 
@@ -118,6 +131,11 @@ DEFAULT_GAINS = "gains_default.csv"  # the shipped table: PRESETS["default"] sav
 YAML_FIELDS = ("mode", "law", "implicit_horizon", "pressure_horizon", "acceleration_source", "acceleration_cutoff",
                "levant_lipschitz", "model_cutoff")
 POSITION_GAIN = {"siso": "alpha", "mimo": "alpha_1"}
+# The knobs both modes' controllers read (ControllerParams has one of each): a joint search
+# (--mode both) gives them one value for both modes, as the controller's defaults must.
+SHARED_KNOBS = ("implicit_horizon", "acceleration_cutoff", "levant_lipschitz", "model_cutoff")
+# m, the paper's bench max errors (section 6: SISO 1.38 mm, MIMO 1.84 mm), the units of a joint cost.
+PAPER_BENCH = {"siso": 1.38e-3, "mimo": 1.84e-3}
 KNOB_UNITS = {"alpha": "m/s^3", "alpha_1": "m/s^3", "alpha_2": "Pa/s", "implicit_horizon": "s",
               "pressure_horizon": "s", "acceleration_cutoff": "Hz", "levant_lipschitz": "m/s^3", "model_cutoff": "Hz"}
 # What --hold may name: epsilon and every knob refinement varies.
@@ -218,6 +236,42 @@ class Score:
         return (self.refused is not None, self.cost, self.excess)
 
 
+Joint = tuple  # of Candidate, one per mode of the search, sharing epsilon, law, source and SHARED_KNOBS
+
+
+@dataclass(frozen=True)
+class JointScore:
+    """A point of the search (one candidate per mode) and its evaluation.
+
+    The cost: with one mode, that mode's (m); with both, the larger of each mode's
+    cost over its :data:`PAPER_BENCH` figure (dimensionless; infinite if either is).
+    """
+
+    members: tuple[Score, ...]
+
+    @property
+    def joint(self) -> Joint:
+        return tuple(s.candidate for s in self.members)
+
+    @property
+    def refused(self) -> str | None:
+        return next((s.refused for s in self.members if s.refused), None)
+
+    @property
+    def cost(self) -> float:
+        if len(self.members) == 1:
+            return self.members[0].cost
+        return max(s.cost / PAPER_BENCH[s.candidate.controller.mode] for s in self.members)
+
+    @property
+    def excess(self) -> float:
+        return sum(s.excess for s in self.members)
+
+    def rank(self) -> tuple[int, float, float]:
+        """The sort key: evaluated first, then cost, then excess."""
+        return (self.refused is not None, self.cost, self.excess)
+
+
 def _set_of(row: dict) -> str:
     """The set of a run's row: the middle of its label ``mode/set/i``."""
     return row["label"].split("/")[1]
@@ -283,36 +337,44 @@ def _rounded(value: float, digits: int = 4) -> float:
     return float(f"{value:.{digits}g}")
 
 
-def refine(ranked: list[Candidate], count: int, rng: random.Random, seen: set[Candidate],
-           hold: tuple[str, ...] = ()) -> list[Candidate]:
-    """Stage 2: ``count`` new candidates around the first :data:`PARENTS` of ``ranked`` in turn,
+def refine(ranked: list[Joint], count: int, rng: random.Random, seen: set[Joint],
+           hold: tuple[str, ...] = ()) -> list[Joint]:
+    """Stage 2: ``count`` new joints around the first :data:`PARENTS` of ``ranked`` in turn,
     the knobs (and ``"epsilon"``) named in ``hold`` kept at the parent's.
 
-    Draws that repeat a candidate of ``seen`` (or of this stage) are drawn again,
-    at most ``10 * count`` draws in all.
+    One factor each for epsilon and the shared knobs (the same for every mode),
+    then one for each mode's own knobs. Draws that repeat a joint of ``seen`` (or
+    of this stage) are drawn again, at most ``10 * count`` draws in all.
     """
     parents = ranked[:PARENTS]
-    out: list[Candidate] = []
+    out: list[Joint] = []
     seen = set(seen)
     for draw in range(10 * count):
         if len(out) == count or not parents:
             break
         parent = parents[draw % len(parents)]
-        c = parent.controller
-        T = c.sampling_period
+        T = parent[0].controller.sampling_period
 
         def factor() -> float:
             return math.exp(rng.uniform(-math.log(SPREAD), math.log(SPREAD)))
 
-        epsilon = parent.epsilon if "epsilon" in hold else max(round(parent.epsilon * factor(), 4), T)
-        values = {name: _rounded(getattr(c, name) * factor()) for name in parent.knobs() if name not in hold}
-        for horizon in ("implicit_horizon", "pressure_horizon"):
-            if horizon in values:
-                values[horizon] = max(values[horizon], T)
-        candidate = Candidate(epsilon, replace(c, **values))
-        if candidate not in seen and epsilon < PRESETS["default"]["t_F"]:
-            seen.add(candidate)
-            out.append(candidate)
+        epsilon = parent[0].epsilon if "epsilon" in hold else max(round(parent[0].epsilon * factor(), 4), T)
+        first = parent[0].controller
+        shared = {name: _rounded(getattr(first, name) * factor()) for name in parent[0].knobs()
+                  if name in SHARED_KNOBS and name not in hold}
+        members = []
+        for member in parent:
+            c = member.controller
+            values = {**shared, **{name: _rounded(getattr(c, name) * factor()) for name in member.knobs()
+                                   if name not in SHARED_KNOBS and name not in hold}}
+            for horizon in ("implicit_horizon", "pressure_horizon"):
+                if horizon in values:
+                    values[horizon] = max(values[horizon], T)
+            members.append(Candidate(epsilon, replace(c, **values)))
+        joint = tuple(members)
+        if joint not in seen and epsilon < PRESETS["default"]["t_F"]:
+            seen.add(joint)
+            out.append(joint)
     return out
 
 
@@ -322,44 +384,54 @@ def paper_runs(mode: str, seeds: int) -> list[tuple[str, object]]:
     return [(f"{mode}/{PAPER_SET}/{i:03d}", replace(base, seed=i)) for i in range(seeds)]
 
 
-def evaluate(candidates: list[Candidate], runs: list[tuple[str, object]], engine: Engine, tables: Tables,
-             max_chattering: float, results: ResultsFile | None = None, duration: float | None = None,
+def evaluate(joints: list[Joint], runs: dict[str, list], engine: Engine, tables: Tables,
+             bounds: dict[str, float], results: ResultsFile | None = None, duration: float | None = None,
              chunk: int = 40, known: dict | None = None,
-             target: PaperTarget | None = None) -> tuple[list[Score], dict[str, dict]]:
-    """Score each candidate on ``runs`` ((label, plant) each), all in one engine workload.
+             targets: dict[str, PaperTarget | None] | None = None) -> tuple[list[JointScore], dict[str, dict]]:
+    """Score each joint on ``runs`` (per mode, (label, plant) each), all in one engine workload.
 
-    Returns the scores (in the order of ``candidates``) and every run's row by key.
+    ``bounds``: per mode, the median chattering bound (V); ``targets``: per mode, the
+    paper-model target or None. Returns the scores (in the order of ``joints``) and
+    every run's row by key.
     """
+    targets = targets or {}
+    candidates = list(dict.fromkeys(c for j in joints for c in j))
     chunks, refused = {}, {}
     for c in candidates:
         table, why = tables.get(c)
         if table is None:
             refused[c] = why
         else:
-            chunks[c] = make_chunks(Setup(c.controller, table, duration), runs, chunk)
+            chunks[c] = make_chunks(Setup(c.controller, table, duration), runs[c.controller.mode], chunk)
     rows, _ = engine.run([ch for cs in chunks.values() for ch in cs], results, known)
-    scores = []
+    scores = {}
     for c in candidates:
+        mode = c.controller.mode
         if c in refused:
-            scores.append(Score(c, math.inf, math.inf, refused=refused[c]))
+            scores[c] = Score(c, math.inf, math.inf, refused=refused[c])
         else:
-            scores.append(score(c, [rows[key] for ch in chunks[c] for key, _, _ in ch.runs], max_chattering,
-                                target))
-    return scores, rows
+            scores[c] = score(c, [rows[key] for ch in chunks[c] for key, _, _ in ch.runs], bounds[mode],
+                              targets.get(mode))
+    return [JointScore(tuple(scores[c] for c in j)) for j in joints], rows
 
 
 @dataclass
 class TuneResult:
-    """What :func:`tune` found for one mode."""
+    """What :func:`tune` found."""
 
-    scores: list[Score]  # every candidate evaluated on the reduced set, best first
-    winner: Score  # its score on the reduced set
-    finalists: list[Score]  # the FINALISTS best of the reduced set, scored on the full set, best first
-    verification: list[SetSummary]  # of the bench runs, per set, then "all"
-    verified_cost: float  # m, the cost on the full set
+    modes: tuple[str, ...]
+    scores: list[JointScore]  # every joint evaluated on the reduced sets, best first
+    winner: JointScore  # on the full sets
+    finalists: list[JointScore]  # the FINALISTS best of the reduced sets, scored on the full sets, best first
+    verification: dict[str, list[SetSummary]]  # per mode, of the bench runs: per set, then "all"
     table: GainTable | None
-    screen: list[str]  # labels of the screen's draws
-    target: PaperTarget | None  # the paper-model target, if any
+    screen: dict[str, list[str]]  # per mode, the labels of the screen's draws
+    targets: dict[str, PaperTarget | None]  # per mode, the paper-model target
+
+    @property
+    def verified_cost(self) -> float:
+        """The winner's cost on the full sets (infinite: nothing met the bounds)."""
+        return self.winner.cost if self.finalists else math.inf
 
 
 def _hardest(draws: list[tuple[str, object]], rows: dict[str, dict], keys: dict[str, str],
@@ -373,16 +445,18 @@ def _hardest(draws: list[tuple[str, object]], rows: dict[str, dict], keys: dict[
     return [(label, plant) for label, plant in draws if label in chosen]
 
 
-def tune(mode: str, run_set: RunSet, screen_draws: int, engine: Engine, *, laws=LAWS, sources=TUNABLE_SOURCES,
-         epsilons=(0.02, 0.03, 0.05), gain_factors=(0.5, 1.0), refine_count: int = 16, seed: int = 1,
-         max_chattering: float | None = None, base: ControllerParams | None = None, base_epsilon: float | None = None,
-         hold: tuple[str, ...] = (), screen: str = "hardest", paper_ratio: float = PAPER_RATIO,
-         paper_seeds: int = PAPER_SEEDS, results: ResultsFile | None = None, duration: float | None = None,
-         chunk: int = 40) -> TuneResult:
-    """Search one mode's tuning (stages 1-3 of the module docstring) on ``engine`` (entered).
+def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Engine, *, laws=LAWS,
+         sources=TUNABLE_SOURCES, epsilons=(0.02, 0.03, 0.05), gain_factors=(0.5, 1.0), refine_count: int = 16,
+         seed: int = 1, max_chattering: float | None = None, base: ControllerParams | None = None,
+         base_epsilon: float | None = None, hold: tuple[str, ...] = (), screen: str = "hardest",
+         paper_ratio: float = PAPER_RATIO, paper_seeds: int = PAPER_SEEDS, results: ResultsFile | None = None,
+         duration: float | None = None, chunk: int = 40) -> TuneResult:
+    """Search the tuning of ``modes`` (one, or both jointly) on ``engine`` (entered): stages 1-3
+    of the module docstring.
 
     ``base`` (default ``ControllerParams()``) with the table of ``base_epsilon``
-    (default the default preset's) is the grid's centre and the pilot of ``screen="hardest"``.
+    (default the default preset's) is the grid's centre and, per mode, the pilot of
+    ``screen="hardest"``.
 
     Raises
     ------
@@ -390,55 +464,67 @@ def tune(mode: str, run_set: RunSet, screen_draws: int, engine: Engine, *, laws=
         Naming ``--base`` if the controller refuses the base (with the hardest screen),
         ``--paper-ratio`` if it refuses the paper's law.
     """
-    bound = MAX_CHATTERING[mode] if max_chattering is None else max_chattering
+    bounds = {m: MAX_CHATTERING[m] if max_chattering is None else max_chattering for m in modes}
     tables = Tables()
-    base = replace(base or ControllerParams(), mode=mode)
-    full = plant_runs(run_set, mode)
-    papers = paper_runs(mode, paper_seeds) if paper_ratio > 0 else []
+    base = base or ControllerParams()
+    full = {m: plant_runs(run_set, m) for m in modes}
+    papers = {m: paper_runs(m, paper_seeds) if paper_ratio > 0 else [] for m in modes}
     rows: dict[str, dict] = {}
-    target = None
-    if papers:
-        reference = Candidate(PRESETS["default"]["epsilon"], replace(ControllerParams(mode=mode), **PAPER_LAW))
-        table, why = tables.get(reference)
-        if table is None:
-            raise ParameterError("--paper-ratio", f"the paper's law, its reference, is refused: {why}")
-        rows, _ = engine.run(make_chunks(Setup(reference.controller, table, duration), papers, chunk), results)
-        target = PaperTarget(paper_figures(list(rows.values())), paper_ratio)
-    draws = [(label, plant) for label, plant in full if label.split("/")[1] == "monte carlo"]
-    others = [(label, plant) for label, plant in full if label.split("/")[1] != "monte carlo"]
-    if screen == "hardest" and len(draws) > screen_draws:
-        pilot = Candidate(PRESETS["default"]["epsilon"] if base_epsilon is None else base_epsilon, base)
-        (p,), pilot_rows = evaluate([pilot], full, engine, tables, bound, results, duration, chunk)
+    targets: dict[str, PaperTarget | None] = dict.fromkeys(modes)
+    if paper_ratio > 0:
+        chunks = {}
+        for m in modes:
+            reference = Candidate(PRESETS["default"]["epsilon"], replace(ControllerParams(mode=m), **PAPER_LAW))
+            table, why = tables.get(reference)
+            if table is None:
+                raise ParameterError("--paper-ratio", f"the paper's law, its reference, is refused: {why}")
+            chunks[m] = make_chunks(Setup(reference.controller, table, duration), papers[m], chunk)
+        rows, _ = engine.run([c for cs in chunks.values() for c in cs], results)
+        for m in modes:
+            targets[m] = PaperTarget(paper_figures([rows[k] for c in chunks[m] for k, _, _ in c.runs]), paper_ratio)
+    draws = {m: [(label, plant) for label, plant in full[m] if _set_of({"label": label}) == "monte carlo"]
+             for m in modes}
+    if screen == "hardest" and len(draws[modes[0]]) > screen_draws:
+        pilot = tuple(Candidate(PRESETS["default"]["epsilon"] if base_epsilon is None else base_epsilon,
+                                replace(base, mode=m)) for m in modes)
+        (p,), pilot_rows = evaluate([pilot], full, engine, tables, bounds, results, duration, chunk)
         if p.refused:
             raise ParameterError("--base", f"the controller refuses it: {p.refused}")
         rows.update(pilot_rows)
-        keys = {label: key for (label, _), key in zip(full, p.keys)}
-        chosen = _hardest(draws, rows, keys, screen_draws)
+        chosen = {}
+        for member in p.members:
+            m = member.candidate.controller.mode
+            keys = {label: key for (label, _), key in zip(full[m], member.keys)}
+            chosen[m] = _hardest(draws[m], rows, keys, screen_draws)
     else:
-        chosen = draws[:screen_draws]
-    reduced = others + chosen + papers
-    candidates = grid(mode, laws, sources, epsilons, gain_factors, base)
-    scores, more_rows = evaluate(candidates, reduced, engine, tables, bound, results, duration, chunk, rows, target)
+        chosen = {m: draws[m][:screen_draws] for m in modes}
+    reduced = {m: [r for r in full[m] if _set_of({"label": r[0]}) != "monte carlo"] + chosen[m] + papers[m]
+               for m in modes}
+    joints = list(zip(*(grid(m, laws, sources, epsilons, gain_factors, base) for m in modes)))
+    scores, more_rows = evaluate(joints, reduced, engine, tables, bounds, results, duration, chunk, rows, targets)
     rows.update(more_rows)
-    ranked = sorted(scores, key=Score.rank)
-    more = refine([s.candidate for s in ranked if s.refused is None], refine_count, random.Random(seed),
-                  set(candidates), hold)
+    ranked = sorted(scores, key=JointScore.rank)
+    more = refine([s.joint for s in ranked if s.refused is None], refine_count, random.Random(seed), set(joints),
+                  hold)
     if more:
-        extra, extra_rows = evaluate(more, reduced, engine, tables, bound, results, duration, chunk, rows, target)
+        extra, extra_rows = evaluate(more, reduced, engine, tables, bounds, results, duration, chunk, rows, targets)
         rows.update(extra_rows)
-        ranked = sorted(scores + extra, key=Score.rank)
-    labels = [label for label, _ in chosen]
+        ranked = sorted(scores + extra, key=JointScore.rank)
+    screens = {m: [label for label, _ in chosen[m]] for m in modes}
     finalists = [s for s in ranked if s.refused is None][:FINALISTS]
     if not finalists:
-        return TuneResult(ranked, ranked[0], [], [], math.inf, None, labels, target)
-    verified, full_rows = evaluate([s.candidate for s in finalists], full + papers, engine, tables, bound, results,
-                                   duration, chunk, rows, target)
-    verified = sorted(verified, key=Score.rank)
-    v = verified[0]
-    winner = next(s for s in finalists if s.candidate == v.candidate)
-    table, _ = tables.get(v.candidate)
-    bench_rows = [full_rows[k] for k in v.keys if _set_of(full_rows[k]) != PAPER_SET]
-    return TuneResult(ranked, winner, verified, summaries_by_set(mode, bench_rows), v.cost, table, labels, target)
+        return TuneResult(modes, ranked, ranked[0], [], {}, None, screens, targets)
+    verified, full_rows = evaluate([s.joint for s in finalists], {m: full[m] + papers[m] for m in modes}, engine,
+                                   tables, bounds, results, duration, chunk, rows, targets)
+    verified = sorted(verified, key=JointScore.rank)
+    winner = verified[0]
+    table, _ = tables.get(winner.joint[0])
+    verification = {}
+    for member in winner.members:
+        m = member.candidate.controller.mode
+        verification[m] = summaries_by_set(m, [full_rows[k] for k in member.keys if _set_of(full_rows[k]) != PAPER_SET])
+    return TuneResult(modes, ranked, winner, verified, verification, table, screens, targets)
+
 
 # --- tuning files ------------------------------------------------------------------------------------
 
@@ -648,10 +734,21 @@ def _paper_text(f: PaperFigures, target: PaperTarget) -> str:
 
 def _score_line(s: Score, target: PaperTarget | None) -> str:
     """A candidate's evaluated score, one line: cost, worst error, median chattering, divergences."""
+    if s.refused:
+        return f"refused: {s.candidate.describe()}"
     cost = f"{s.cost * 1e3:.3f} mm" if math.isfinite(s.cost) else "inf"
     paper = f", {_paper_text(s.paper, target)}" if s.paper is not None else ""
     return (f"cost {cost:>10}, worst err {s.summary.worst_max_error_m * 1e3:.3f} mm, median chattering "
             f"{s.summary.median_chattering_v:.2f} V, {s.summary.diverged} diverged{paper}: {s.candidate.describe()}")
+
+
+def _joint_lines(js: JointScore, targets: dict, head: str) -> list[str]:
+    """A joint's evaluation: its one member's line, or the joint cost and a line per member."""
+    members = [_score_line(m, targets.get(m.candidate.controller.mode)) for m in js.members]
+    if len(members) == 1:
+        return [head + members[0]]
+    cost = f"{js.cost:.3f}" if math.isfinite(js.cost) else "inf"
+    return [head + f"cost {cost} of the paper's bench figures"] + [" " * len(head) + m for m in members]
 
 
 def _score_dict(s: Score) -> dict:
@@ -661,37 +758,65 @@ def _score_dict(s: Score) -> dict:
             "paper": s.paper.__dict__ if s.paper else None}
 
 
-def _cost_text(bound: float, target: PaperTarget | None) -> str:
+def _joint_dict(js: JointScore) -> dict:
+    """A joint and its score, for ``--json``: its cost and its members' scores."""
+    return {"cost": js.cost, "excess": js.excess, "members": [_score_dict(m) for m in js.members]}
+
+
+def _cost_text(modes: tuple[str, ...], bounds: dict[str, float], targets: dict) -> str:
     """What the cost is, with the search's bounds."""
-    text = f"worst max error with median chattering <= {bound:g} V, no run diverged"
-    if target is not None:
-        ref = target.reference
-        text += (f", and on the paper's model ({ref.runs} seeds) mean max error <= {ref.max_error_m * 1e3:.3f} mm "
-                 f"and mean chattering <= {target.max_chattering_v:.2f} V (the paper's law's "
-                 f"{ref.chattering_v:.2f} V / {target.ratio:g})")
-    return text
+    def one(m: str) -> str:
+        text = f"worst max error with median chattering <= {bounds[m]:g} V, no run diverged"
+        target = targets.get(m)
+        if target is not None:
+            ref = target.reference
+            text += (f", and on the paper's model ({ref.runs} seeds) mean max error <= "
+                     f"{ref.max_error_m * 1e3:.3f} mm and mean chattering <= {target.max_chattering_v:.2f} V "
+                     f"(the paper's law's {ref.chattering_v:.2f} V / {target.ratio:g})")
+        return text
+
+    if len(modes) == 1:
+        return one(modes[0])
+    return ("the larger of each mode's cost over its paper's bench figure ("
+            + ", ".join(f"{m} {PAPER_BENCH[m] * 1e3:g} mm" for m in modes) + "), each mode's cost its "
+            + "; ".join(f"{m}: {one(m)}" for m in modes))
 
 
-def _report(mode: str, result: TuneResult, bound: float, files) -> str:
-    lines = [f"hosm-tune: {mode}: {len(result.scores)} candidates, cost = {_cost_text(bound, result.target)}",
-             f"screen: the corners and {len(result.screen)} draws: "
-             + ", ".join(label.split("/")[-1] for label in result.screen)]
+def _report(result: TuneResult, bounds: dict[str, float], files) -> str:
+    modes = result.modes
+    lines = [f"hosm-tune: {'+'.join(modes)}: {len(result.scores)} candidates, cost = "
+             f"{_cost_text(modes, bounds, result.targets)}"]
+    lines += [f"screen{f' ({m})' if len(modes) > 1 else ''}: the corners and {len(result.screen[m])} draws: "
+              + ", ".join(label.split("/")[-1] for label in result.screen[m]) for m in modes]
     for i, s in enumerate(result.scores[:10]):
-        if s.refused:
-            lines.append(f"  {i + 1:>3}. refused: {s.candidate.describe()}")
-        else:
-            lines.append(f"  {i + 1:>3}. {_score_line(s, result.target)}")
+        lines += _joint_lines(s, result.targets, f"  {i + 1:>3}. ")
     if result.finalists:
         lines.append(f"the {len(result.finalists)} best, on the full set:")
-        lines += [f"       {_score_line(s, result.target)}" for s in result.finalists]
-    w = result.winner
-    lines.append(f"winner: {w.candidate.describe()}")
+        for s in result.finalists:
+            lines += _joint_lines(s, result.targets, "       ")
+    lines += [f"winner: {c.describe()}" for c in result.winner.joint]
     if result.verification:
-        cost = f"{result.verified_cost * 1e3:.3f} mm" if math.isfinite(result.verified_cost) else "inf"
-        lines.append(f"verification on the full set: cost {cost}")
-        lines.append(format_summary(result.verification))
+        cost = result.verified_cost
+        text = "inf" if not math.isfinite(cost) else f"{cost * 1e3:.3f} mm" if len(modes) == 1 else f"{cost:.3f}"
+        lines.append(f"verification on the full set: cost {text}")
+        lines.append(format_summary([v for m in modes for v in result.verification[m]]))
     lines += [f"wrote {p}" for p in files]
     return "\n".join(lines)
+
+
+def _comment(result: TuneResult, mode: str, bounds: dict[str, float], run_set: RunSet) -> str:
+    """The header of a written tuning file: what was searched, its cost and this mode's figures."""
+    member = next(s for s in result.winner.members if s.candidate.controller.mode == mode)
+    target = result.targets.get(mode)
+    paper = f"\n{_paper_text(member.paper, target)}" if member.paper else ""
+    joint = (f"joint search {'+'.join(result.modes)}: cost {result.verified_cost:.3f}\n"
+             if len(result.modes) > 1 else "")
+    return (f"hosm-tune: {member.candidate.describe()}\n{joint}"
+            f"cost ({_cost_text(result.modes, bounds, result.targets)}):\n"
+            f"{mode}: {member.cost * 1e3:.3f} mm over {result.verification[mode][-1].runs} runs, "
+            f"plant {run_set.preset}, valve {run_set.valve_range[0]:g}-{run_set.valve_range[1]:g} Hz, "
+            f"delay {run_set.delay_range[0]}-{run_set.delay_range[1]} periods, "
+            f"noise {'on' if run_set.noise else 'off'}{paper}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -704,50 +829,39 @@ def main(argv: list[str] | None = None) -> int:
         if args.bench_engine:
             return _bench(args, modes, run_set, options)
         engine, results = engine_from_args(args, "hosm-tune")
-        found = {}
         with engine:
-            for mode in modes:
-                found[mode] = tune(mode, run_set, args.screen_draws, engine, results=results,
-                                   duration=args.duration, chunk=args.chunk, **options)
-        status, report = 0, {}
-        for mode, result in found.items():
-            bound = MAX_CHATTERING[mode] if args.max_chattering is None else args.max_chattering
-            files = ()
-            if math.isfinite(result.verified_cost):
-                final = next(s for s in result.finalists if s.candidate == result.winner.candidate)
-                paper = f"\n{_paper_text(final.paper, result.target)}" if final.paper else ""
-                comment = (f"hosm-tune: {result.winner.candidate.describe()}\n"
-                           f"cost ({_cost_text(bound, result.target)}):\n"
-                           f"{result.verified_cost * 1e3:.3f} mm over {result.verification[-1].runs} runs, "
-                           f"plant {run_set.preset}, valve {run_set.valve_range[0]:g}-{run_set.valve_range[1]:g} Hz, "
-                           f"delay {run_set.delay_range[0]}-{run_set.delay_range[1]} periods, "
-                           f"noise {'on' if run_set.noise else 'off'}{paper}")
-                files = write_tuning(args.out, result.winner.candidate, result.table, comment)
-            else:
-                status = 1
-            report[mode] = (result, bound, files)
+            result = tune(modes, run_set, args.screen_draws, engine, results=results, duration=args.duration,
+                          chunk=args.chunk, **options)
+        bounds = {m: MAX_CHATTERING[m] if args.max_chattering is None else args.max_chattering for m in modes}
+        files = []
+        if math.isfinite(result.verified_cost):
+            for candidate in result.winner.joint:
+                mode = candidate.controller.mode
+                files += write_tuning(args.out, candidate, result.table, _comment(result, mode, bounds, run_set))
     except HosmError as exc:
         print(f"hosm-tune: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return interrupted("hosm-tune", results)
     if args.json:
-        print(json_text({mode: {
-            "candidates": [_score_dict(s) for s in r.scores],
-            "finalists": [_score_dict(s) for s in r.finalists],
-            "winner": {"epsilon_s": r.winner.candidate.epsilon, **r.winner.candidate.controller.__dict__},
-            "verified_cost_m": r.verified_cost, "verification": [v.__dict__ for v in r.verification],
-            "screen": r.screen, "paper_target": None if r.target is None else {
-                "reference": r.target.reference.__dict__, "ratio": r.target.ratio,
-                "max_chattering_v": r.target.max_chattering_v},
-            "files": [str(f) for f in files]} for mode, (r, _, files) in report.items()}))
+        report = {m: {"winner": {"epsilon_s": c.epsilon, **c.controller.__dict__},
+                      "verification": [v.__dict__ for v in result.verification.get(m, [])],
+                      "screen": result.screen[m], "paper_target": None if result.targets[m] is None else {
+                          "reference": result.targets[m].reference.__dict__, "ratio": result.targets[m].ratio,
+                          "max_chattering_v": result.targets[m].max_chattering_v}}
+                  for m, c in zip(modes, result.winner.joint)}
+        report["search"] = {"modes": list(modes), "verified_cost": result.verified_cost,
+                            "candidates": [_joint_dict(s) for s in result.scores],
+                            "finalists": [_joint_dict(s) for s in result.finalists],
+                            "files": [str(f) for f in files]}
+        print(json_text(report))
     else:
-        for mode, (result, bound, files) in report.items():
-            print(_report(mode, result, bound, files), flush=True)
-            if not files:
-                print(f"hosm-tune: {mode}: no candidate met the bound on the full set: nothing written",
-                      file=sys.stderr)
-    return status
+        print(_report(result, bounds, files), flush=True)
+    if not files:
+        print(f"hosm-tune: {'+'.join(modes)}: no candidate met the bounds on the full set: nothing written",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
