@@ -120,7 +120,7 @@ PAPER_ARGS = [a for name, value in PAPER_LAW.items() for a in ('-p', f'{name}:={
 def replay_offline(result, refs, alpha):
     """What a controller with ``alpha`` answers to the recorded states (open loop)."""
     table = load_gain_table(gains_path('default'))
-    ctrl = SlidingModeController(ControllerParams(alpha=alpha, **PAPER_LAW), fit_nominal_model(PlantParams()), table)
+    ctrl = SlidingModeController(ControllerParams(**{**PAPER_LAW, "alpha": alpha}), fit_nominal_model(PlantParams()), table)
     s = result.signals
     out = []
 

@@ -73,7 +73,7 @@ def sigma3_second_implementation(m, meas, u_p, u_n):
 def test_siso_law_gives_sigma3_equal_minus_alpha_sign_s(model, table):
     # Eq (32) inverts the nominal model: plugging its output back into an
     # independent sigma''' must give exactly -alpha sign(S) (+ y_ref''').
-    ctrl = SlidingModeController(ControllerParams(mode="siso", alpha=50.0, **PAPER_LAW), model, table)
+    ctrl = SlidingModeController(ControllerParams(**{**PAPER_LAW, "mode": "siso", "alpha": 50.0}), model, table)
     rng = np.random.default_rng(1)
     checked = 0
     for _ in range(50):
@@ -92,7 +92,7 @@ def test_siso_law_gives_sigma3_equal_minus_alpha_sign_s(model, table):
 
 def test_mimo_law_decouples_position_and_pressure(model, table):
     # Eqs (36)-(41): sigma_1''' = -alpha_1 sign(S_1), sigma_2' = -alpha_2 sign(sigma_2).
-    ctrl = SlidingModeController(ControllerParams(mode="mimo", alpha_1=30.0, alpha_2=2e4, **PAPER_LAW), model, table)
+    ctrl = SlidingModeController(ControllerParams(**{**PAPER_LAW, "mode": "mimo", "alpha_1": 30.0, "alpha_2": 2e4}), model, table)
     rng = np.random.default_rng(2)
     checked = 0
     for _ in range(50):
@@ -116,7 +116,7 @@ def test_three_steps_on_an_ideal_triple_integrator(model, table):
     # under the equivalent control). S reaches 0 in finite time (step i), then
     # sigma reaches a small vicinity of 0 by t0 + t_F - epsilon (steps ii-iii).
     alpha = 200.0
-    params = ControllerParams(mode="siso", alpha=alpha, **{**PAPER_LAW, "acceleration_source": "truth"})
+    params = ControllerParams(**{**PAPER_LAW, "mode": "siso", "alpha": alpha, "acceleration_source": "truth"})
     ctrl = SlidingModeController(params, model, table)
     sig = np.array([2e-3, 0.0, 0.0])  # sigma, sigma_dot, sigma_ddot
     pp, pn = 3e5, 4.3e5
@@ -246,8 +246,8 @@ def test_implicit_siso_law_solves_the_sign_one_horizon_ahead(model, table, h):
     # sigma''' = -alpha proj(S_hat / (h alpha)): S(t + h) = S_hat - h alpha w is 0 inside the band
     # and the explicit law's outside, where the outputs must be the explicit law's bit for bit.
     implicit = SlidingModeController(
-        ControllerParams(alpha=50.0, **{**PAPER_LAW, "law": "implicit", "implicit_horizon": h}), model, table)
-    explicit = SlidingModeController(ControllerParams(alpha=50.0, **PAPER_LAW), model, table)
+        ControllerParams(**{**PAPER_LAW, "alpha": 50.0, "law": "implicit", "implicit_horizon": h}), model, table)
+    explicit = SlidingModeController(ControllerParams(**{**PAPER_LAW, "alpha": 50.0}), model, table)
     rng = np.random.default_rng(3)
     inside = outside = 0
     for _ in range(200):

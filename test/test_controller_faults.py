@@ -89,7 +89,7 @@ PAPER_PARAMETERS = [f"{name}:={value}" for name, value in PAPER_LAW.items()]
 
 def _law(alpha: float = ControllerParams().alpha):
     """The command a fresh SISO core gives for STATE against REF (constant: no history)."""
-    core = SlidingModeController(ControllerParams(alpha=alpha, **PAPER_LAW), fit_nominal_model(PlantParams()),
+    core = SlidingModeController(ControllerParams(**{**PAPER_LAW, "alpha": alpha}), fit_nominal_model(PlantParams()),
                                  load_gain_table(config_file("gains_default.csv")))
     ref = SimpleNamespace(velocity=0.0, acceleration=0.0, jerk=0.0, pressure_p_rate=0.0, **REF)
     return core.update(0.0, SimpleNamespace(**STATE), ref)

@@ -125,9 +125,12 @@ LEVANT_LAMBDA = (1.1, 1.5)
 VALVE_DAMPING = 0.7  # damping ratio of the valve lag the holdability test assumes (the bench preset's)
 
 # The paper's controller as printed: eq (32) / (41) with sign(S) at each sample, the
-# acceleration a backward difference of the measured velocity, checked for the ideal
-# valves of model (1). ControllerParams(**PAPER_LAW) is the baseline of every comparison.
-PAPER_LAW = {"law": "explicit", "acceleration_source": "derivative", "valve_bandwidth": 0.0, "loop_delay": 0}
+# acceleration a backward difference of the measured velocity, its gains (alpha = 520 and
+# alpha_2 = 4e5, section 6; alpha_1 = 300, not its 150, see ControllerParams.alpha_1),
+# checked for the ideal valves of model (1). ControllerParams(**PAPER_LAW) is the
+# baseline of every comparison, whatever the shipped tuning.
+PAPER_LAW = {"law": "explicit", "acceleration_source": "derivative", "alpha": 520.0, "alpha_1": 300.0,
+             "alpha_2": 4.0e5, "valve_bandwidth": 0.0, "loop_delay": 0}
 
 # The ControllerParams fields SlidingModeController.set_switching_gains may change.
 SWITCHING_GAINS = ("alpha", "alpha_1", "alpha_2")
