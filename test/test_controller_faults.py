@@ -87,7 +87,7 @@ FAULT = {v: k for k, v in vars(ControllerStatus).items() if k.startswith("FAULT_
 PAPER_PARAMETERS = [f"{name}:={value}" for name, value in PAPER_LAW.items()]
 
 
-def _law(alpha: float = ControllerParams().alpha):
+def _law(alpha: float = PAPER_LAW["alpha"]):
     """The command a fresh SISO core gives for STATE against REF (constant: no history)."""
     core = SlidingModeController(ControllerParams(**{**PAPER_LAW, "alpha": alpha}), fit_nominal_model(PlantParams()),
                                  load_gain_table(config_file("gains_default.csv")))
@@ -512,7 +512,7 @@ def test_parameters_at_run_time(harness, start):
     for value in (-1.0, 2e9):
         r = set_("alpha", value)
         assert not r.successful and "alpha" in r.reason and "1e-06" in r.reason and "1000000000" in r.reason, r
-    assert get("alpha") == ControllerParams().alpha
+    assert get("alpha") == PAPER_LAW["alpha"]
     c, _ = harness.step()
     assert (c.u_p, c.u_n) == (old.u_p, old.u_n)  # the old gain still in force
 

@@ -435,14 +435,14 @@ class TestRealTimeGraph:
         env, listener = realtime_graph["env"], realtime_graph["listener"]
         got = until("ros2 param get /controller alpha",
                     lambda: ros2(env, "param", "get", "--no-daemon", "--spin-time", "2", "/controller", "alpha").stdout)
-        assert "Double value is: 520.0" in got, got
+        assert f"Double value is: {ControllerParams().alpha}" in got, got
         refused = until("ros2 param set /controller alpha -1.0", lambda: (lambda d: d.stdout + d.stderr
                         if "Node not found" not in d.stdout + d.stderr else None)(
             ros2(env, "param", "set", "--no-daemon", "--spin-time", "2", "/controller", "alpha", "-1.0")))
         assert "Setting parameter failed" in refused and "alpha" in refused, refused
         assert "1e-06" in refused and "1e+09" in refused or "range" in refused, refused  # the range named
         after = ros2(env, "param", "get", "--no-daemon", "--spin-time", "2", "/controller", "alpha").stdout
-        assert "Double value is: 520.0" in after, after
+        assert f"Double value is: {ControllerParams().alpha}" in after, after
         t0 = time.monotonic()
         until("commands after the refused change", lambda: len(listener.since(t0)[0]) > 100)
         assert realtime_graph["procs"]["controller"].alive()
@@ -541,7 +541,7 @@ def test_param_set_alpha_takes_effect_at_the_next_sample(cli_env, tmp_path):
         dumped = until("ros2 param dump /controller", lambda: ros2(
             cli_env, "param", "dump", "--no-daemon", "--spin-time", "2", "/controller").stdout)
         node_parameters = yaml.safe_load(dumped)["/controller"]["ros__parameters"]
-        assert node_parameters["alpha"] == 520.0
+        assert node_parameters["alpha"] == PAPER_LAW["alpha"]  # the law it was started with
         changed = until("ros2 param set /controller alpha 400.0", lambda: (lambda d: d.stdout
                         if "Set parameter successful" in d.stdout else None)(
             ros2(cli_env, "param", "set", "--no-daemon", "--spin-time", "2", "/controller", "alpha", "400.0")))

@@ -65,6 +65,10 @@ def test_tiny_search_picks_the_directly_best_candidate_and_writes_its_files(tmp_
     assert params["acceleration_source"] == "derivative" and params["mode"] == "siso"
     assert load_gain_table(params["gains_file"]).epsilon == eps
     assert f"cost {best * 1e3:.3f} mm" in out and "winner: explicit, derivative" in out
+    # The file names the command that wrote it, without the options of where the runs went.
+    command = (tmp_path / "tuning_siso.yaml").read_text().splitlines()[1]
+    assert command.startswith("# hosm-tune --plant paper --mode siso") and "--epsilons 0.05,0.08" in command
+    assert "--out" not in command and "--scheduler" not in command and "--no-progress" not in command
     controller, gains = tune.read_tuning(tmp_path / "tuning_siso.yaml")
     assert controller == EXPLICIT(alpha=best_alpha) and gains == params["gains_file"]
     # hosm-sweep runs the tuning it wrote.
@@ -281,3 +285,14 @@ def test_bad_option_exits_2_naming_it(argv, name, capsys):
     err = capsys.readouterr().err
     assert f"hosm-tune: error: {name}" in err and "Traceback" not in err
 
+
+
+@pytest.mark.parametrize("mode", ["siso", "mimo"])
+def test_the_shipped_defaults_are_the_tuning_hosm_tune_chose(mode):
+    """config/tuning_<mode>.yaml is what hosm-tune wrote (docs/tuning.md has the commands and
+    their reports); the controller's defaults, and config/hosm.yaml with them, are that tuning."""
+    path = config_file(f"tuning_{mode}.yaml")
+    controller, gains = tune.read_tuning(path)
+    assert controller == ControllerParams(mode=mode)
+    assert gains == str(config_file("gains_default.csv"))
+    assert path.read_text().startswith("# hosm-tune: ")

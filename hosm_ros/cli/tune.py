@@ -91,6 +91,7 @@ import argparse
 import math
 import os
 import random
+import shlex
 import sys
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -778,8 +779,8 @@ def _cost_text(modes: tuple[str, ...], bounds: dict[str, float], targets: dict) 
     if len(modes) == 1:
         return one(modes[0])
     return ("the larger of each mode's cost over its paper's bench figure ("
-            + ", ".join(f"{m} {PAPER_BENCH[m] * 1e3:g} mm" for m in modes) + "), each mode's cost its "
-            + "; ".join(f"{m}: {one(m)}" for m in modes))
+            + ", ".join(f"{m} {PAPER_BENCH[m] * 1e3:g} mm" for m in modes) + "); "
+            + "; ".join(f"{m}'s cost: {one(m)}" for m in modes))
 
 
 def _report(result: TuneResult, bounds: dict[str, float], files) -> str:
@@ -804,14 +805,32 @@ def _report(result: TuneResult, bounds: dict[str, float], files) -> str:
     return "\n".join(lines)
 
 
-def _comment(result: TuneResult, mode: str, bounds: dict[str, float], run_set: RunSet) -> str:
-    """The header of a written tuning file: what was searched, its cost and this mode's figures."""
+# Options that choose where and how the runs go, not what they are: left out of a file's command line.
+ENGINE_OPTIONS = {"--results": 1, "--out": 1, "--scheduler": 1, "--workers": 1, "--chunk": 1, "--no-progress": 0,
+                  "--json": 0}
+
+
+def _command_line(argv: list[str]) -> str:
+    """``hosm-tune`` and ``argv`` without :data:`ENGINE_OPTIONS` (they do not change the result)."""
+    kept, skip = [], 0
+    for arg in argv:
+        if skip:
+            skip -= 1
+        elif arg.split("=", 1)[0] in ENGINE_OPTIONS:
+            skip = 0 if "=" in arg else ENGINE_OPTIONS[arg]
+        else:
+            kept.append(arg)
+    return shlex.join(["hosm-tune", *kept])
+
+
+def _comment(result: TuneResult, mode: str, bounds: dict[str, float], run_set: RunSet, command: str) -> str:
+    """The header of a written tuning file: the command, what was searched, its cost and this mode's figures."""
     member = next(s for s in result.winner.members if s.candidate.controller.mode == mode)
     target = result.targets.get(mode)
     paper = f"\n{_paper_text(member.paper, target)}" if member.paper else ""
     joint = (f"joint search {'+'.join(result.modes)}: cost {result.verified_cost:.3f}\n"
              if len(result.modes) > 1 else "")
-    return (f"hosm-tune: {member.candidate.describe()}\n{joint}"
+    return (f"hosm-tune: {member.candidate.describe()}\n{command}\n{joint}"
             f"cost ({_cost_text(result.modes, bounds, result.targets)}):\n"
             f"{mode}: {member.cost * 1e3:.3f} mm over {result.verification[mode][-1].runs} runs, "
             f"plant {run_set.preset}, valve {run_set.valve_range[0]:g}-{run_set.valve_range[1]:g} Hz, "
@@ -837,7 +856,9 @@ def main(argv: list[str] | None = None) -> int:
         if math.isfinite(result.verified_cost):
             for candidate in result.winner.joint:
                 mode = candidate.controller.mode
-                files += write_tuning(args.out, candidate, result.table, _comment(result, mode, bounds, run_set))
+                comment = _comment(result, mode, bounds, run_set,
+                                   _command_line(sys.argv[1:] if argv is None else argv))
+                files += write_tuning(args.out, candidate, result.table, comment)
     except HosmError as exc:
         print(f"hosm-tune: error: {exc}", file=sys.stderr)
         return 2
