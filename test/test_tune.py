@@ -256,6 +256,25 @@ def test_cost_is_worst_error_under_the_bound_and_infinite_above():
     assert loud.cost == np.inf and loud.excess == pytest.approx(0.25) and loud.paper.chattering_v == 2.5
     coarse = tune.score(candidate, [row, {**paper, "max_error_m": 3e-4}], 2.0, target)
     assert coarse.cost == np.inf and coarse.excess == pytest.approx(0.5)
+    # The hardest corners: their worst max error within the bound, or no cost.
+    hard = {**row, "key": "h", "label": "siso/hardest corners/000", "max_error_m": 3e-3}
+    assert tune.score(candidate, [row, hard], 2.0, stress_bound=4e-3).cost == 1e-4  # not the cost's runs
+    assert tune.score(candidate, [row, hard], 2.0, stress_bound=4e-3).stress_worst_m == 3e-3
+    over = tune.score(candidate, [row, hard], 2.0, stress_bound=2e-3)
+    assert over.cost == np.inf and over.excess == pytest.approx(0.5)
+    assert tune.score(candidate, [row, {**hard, "diverged": True}], 2.0, stress_bound=4e-3).excess == np.inf
+
+
+def test_the_hardest_corners_are_the_table1_corners_at_the_slowest_valve_and_longest_delay():
+    runs = tune.stress_runs(RunSet(), "mimo")
+    corners = plant_runs(RunSet(draws=0), "mimo")
+    assert [label for label, _ in runs] == [f"mimo/hardest corners/{i:03d}" for i in range(32)]
+    for (_, hard), (_, corner) in zip(runs, corners):
+        assert (hard.valve_bandwidth, hard.delay) == (50.0, 2) != (corner.valve_bandwidth, corner.delay)
+        assert replace(hard, valve_bandwidth=corner.valve_bandwidth, delay=corner.delay) == corner
+    # None where the set's corners are there already, or the ranges add nothing to the preset.
+    assert tune.stress_runs(RunSet(corners_at="hardest"), "siso") == []
+    assert tune.stress_runs(RunSet(preset="paper", valve_range=(0.0, 0.0), delay_range=(0, 0)), "siso") == []
 
 
 @pytest.mark.parametrize("argv, name", [
@@ -269,6 +288,8 @@ def test_cost_is_worst_error_under_the_bound_and_infinite_above():
     (["--max-chattering", "0"], "--max-chattering"),
     (["--paper-ratio", "-1"], "--paper-ratio"),
     (["--paper-seeds", "0"], "--paper-seeds"),
+    (["--stress-error", "-1"], "--stress-error"),
+    (["--alpha1", "-3"], "--alpha1"),
     (["--hold", "epsilon,beta"], "--hold"),
     (["--base", "/nonexistent/tuning.yaml"], "--base"),
     (["--valve-range", "0,100"], "--valve-range"),

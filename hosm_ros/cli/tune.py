@@ -32,6 +32,14 @@ The cost, minimized: the worst max error over the runs (m), provided
   divided by the ratio (4 by default; 0 leaves this out). The paper's law is
   run on the same seeds in the same run;
 
+- with a valve range or a delay range beyond the preset's, the 32 corners at
+  the slowest valve and the longest delay (``hosm-sweep --corners-at
+  hardest``) hold within ``--stress-error`` times the paper's bench figure
+  (2 by default: 2.76 mm SISO, 3.68 mm MIMO): with them as the only limit, a
+  lower switching gain wins on the preset's corners and the draws and loses
+  the light load at those corners (SISO alpha 390: 69 mm there, alpha 520:
+  2.5 mm);
+
 otherwise infinite. A joint search's cost is the larger of each mode's cost
 over its paper's bench figure (SISO 1.38 mm, MIMO 1.84 mm: below 1, both are
 within the paper's bench), infinite if either is. Among infinite costs the
@@ -44,7 +52,8 @@ The search, deterministic from ``--seed``:
 1. grid: every law of ``--laws`` x source of ``--sources`` x epsilon of
    ``--epsilons`` x factor of ``--gain-factors`` on the base's position
    gain, the other knobs at the base's: the shipped defaults
-   (``ControllerParams()``) or ``--base FILE`` (a tuning YAML);
+   (``ControllerParams()``) or ``--base FILE`` (a tuning YAML), its gains
+   replaced by ``--alpha``, ``--alpha1``, ``--alpha2`` if given;
 2. refinement: ``--refine`` candidates, each around one of the 4 best so
    far in turn, every continuous knob of it (epsilon, position gain,
    alpha_2 and pressure_horizon (MIMO), implicit_horizon, the source's
@@ -111,6 +120,7 @@ from ..engine import (
 )
 from ..paths import config_dir, config_file
 from . import json_text
+from .controller_options import OPTION_OF_FIELD
 
 __all__ = ["main", "build_parser", "Candidate", "Score", "PaperFigures", "PaperTarget", "score", "grid", "refine",
            "evaluate", "tune", "paper_runs", "write_tuning", "read_tuning", "MAX_CHATTERING", "SOURCE_CONSTANT",
@@ -126,6 +136,8 @@ BENCH_MIN_RUNS = 1000
 PAPER_RATIO = 4.0  # default --paper-ratio: issue 11's target, 4x quieter than the paper's law on its model
 PAPER_SEEDS = 16  # default --paper-seeds: hosm-sim --plant paper --seeds 16
 PAPER_SET = "paper model"  # the set name in the labels of the paper-model runs
+STRESS_SET = "hardest corners"  # the set name of the corners at the slowest valve and the longest delay
+STRESS_ERROR = 2.0  # default --stress-error: the bound on the hardest corners, x the paper's bench figure
 SCREENS = ("hardest", "first")
 DEFAULT_GAINS = "gains_default.csv"  # the shipped table: PRESETS["default"] saved by hosm-gains
 # Controller node parameters of the YAML (ControllerParams fields of the same names), besides the gains.
@@ -218,6 +230,8 @@ class Score:
         Of the bench runs; None if the candidate was refused.
     paper : PaperFigures or None
         Its runs on the paper's model, if the search has a :class:`PaperTarget`.
+    stress_worst_m : float or None
+        m, its worst max error on the hardest corners, if the search has them.
     refused : str or None
         Why the controller refused the candidate's gain table.
     keys : tuple of str
@@ -229,6 +243,7 @@ class Score:
     excess: float
     summary: SetSummary | None = None
     paper: PaperFigures | None = None
+    stress_worst_m: float | None = None
     refused: str | None = None
     keys: tuple[str, ...] = ()
 
@@ -278,21 +293,34 @@ def _set_of(row: dict) -> str:
     return row["label"].split("/")[1]
 
 
-def score(candidate: Candidate, rows: list[dict], max_chattering: float, target: PaperTarget | None = None) -> Score:
+def score(candidate: Candidate, rows: list[dict], max_chattering: float, target: PaperTarget | None = None,
+          stress_bound: float | None = None) -> Score:
     """The cost of ``candidate`` from its runs' rows (see the module docstring).
 
-    ``rows`` holds at least one bench run, and the paper-model runs when ``target`` is given.
+    ``rows`` holds at least one bench run, the paper-model runs when ``target`` is
+    given, the hardest corners when ``stress_bound`` (m, on their worst max error) is.
     """
-    bench = [r for r in rows if _set_of(r) != PAPER_SET]
+    bench = [r for r in rows if _set_of(r) not in (PAPER_SET, STRESS_SET)]
     s = summarize(candidate.controller.mode, "screen", bench)
     excess = s.diverged + max(0.0, s.median_chattering_v - max_chattering) / max_chattering
-    paper = None
+    paper = stress = None
     if target is not None:
         paper = paper_figures([r for r in rows if _set_of(r) == PAPER_SET])
         excess += target.excess(paper)
+    if stress_bound is not None:
+        stress = _worst_error([r for r in rows if _set_of(r) == STRESS_SET])
+        excess += max(0.0, stress - stress_bound) / stress_bound
     feasible = s.diverged == 0 and excess == 0.0 and math.isfinite(s.worst_max_error_m)
-    return Score(candidate, s.worst_max_error_m if feasible else math.inf, excess, s, paper,
+    return Score(candidate, s.worst_max_error_m if feasible else math.inf, excess, s, paper, stress,
                  keys=tuple(r["key"] for r in rows))
+
+
+def _worst_error(rows: list[dict]) -> float:
+    """m, the largest max error of ``rows``; infinite if a run diverged or has none."""
+    errors = [r["max_error_m"] for r in rows]
+    if any(r["diverged"] for r in rows) or not all(math.isfinite(e) for e in errors):
+        return math.inf
+    return max(errors)
 
 
 def _table(epsilon: float) -> GainTable:
@@ -379,6 +407,18 @@ def refine(ranked: list[Joint], count: int, rng: random.Random, seen: set[Joint]
     return out
 
 
+def stress_runs(run_set: RunSet, mode: str) -> list[tuple[str, object]]:
+    """``(label, plant)``: the 32 corners at the slowest valve and the longest delay of the
+    ranges, labelled ``<mode>/hardest corners/<i>``; none if the run set's corners are
+    already there, or those are the preset's valve and delay."""
+    base = plant_preset(run_set.preset)
+    hardest = (run_set.valve_range[0], run_set.delay_range[1])
+    if not run_set.corners or run_set.corners_at == "hardest" or hardest == (base.valve_bandwidth, base.delay):
+        return []
+    corners = plant_runs(replace(run_set, draws=0, corners_at="hardest"), mode)
+    return [(f"{mode}/{STRESS_SET}/{label.split('/')[-1]}", plant) for label, plant in corners]
+
+
 def paper_runs(mode: str, seeds: int) -> list[tuple[str, object]]:
     """``(label, plant)``: the ``paper`` preset with noise seeds 0 to ``seeds - 1`` (hosm-sim's)."""
     base = plant_preset("paper", noise=True)
@@ -387,15 +427,16 @@ def paper_runs(mode: str, seeds: int) -> list[tuple[str, object]]:
 
 def evaluate(joints: list[Joint], runs: dict[str, list], engine: Engine, tables: Tables,
              bounds: dict[str, float], results: ResultsFile | None = None, duration: float | None = None,
-             chunk: int = 40, known: dict | None = None,
-             targets: dict[str, PaperTarget | None] | None = None) -> tuple[list[JointScore], dict[str, dict]]:
+             chunk: int = 40, known: dict | None = None, targets: dict[str, PaperTarget | None] | None = None,
+             stress_bounds: dict[str, float | None] | None = None) -> tuple[list[JointScore], dict[str, dict]]:
     """Score each joint on ``runs`` (per mode, (label, plant) each), all in one engine workload.
 
     ``bounds``: per mode, the median chattering bound (V); ``targets``: per mode, the
-    paper-model target or None. Returns the scores (in the order of ``joints``) and
-    every run's row by key.
+    paper-model target or None; ``stress_bounds``: per mode, the bound on the hardest
+    corners (m) or None. Returns the scores (in the order of ``joints``) and every
+    run's row by key.
     """
-    targets = targets or {}
+    targets, stress_bounds = targets or {}, stress_bounds or {}
     candidates = list(dict.fromkeys(c for j in joints for c in j))
     chunks, refused = {}, {}
     for c in candidates:
@@ -412,7 +453,7 @@ def evaluate(joints: list[Joint], runs: dict[str, list], engine: Engine, tables:
             scores[c] = Score(c, math.inf, math.inf, refused=refused[c])
         else:
             scores[c] = score(c, [rows[key] for ch in chunks[c] for key, _, _ in ch.runs], bounds[mode],
-                              targets.get(mode))
+                              targets.get(mode), stress_bounds.get(mode))
     return [JointScore(tuple(scores[c] for c in j)) for j in joints], rows
 
 
@@ -428,6 +469,7 @@ class TuneResult:
     table: GainTable | None
     screen: dict[str, list[str]]  # per mode, the labels of the screen's draws
     targets: dict[str, PaperTarget | None]  # per mode, the paper-model target
+    stress_bounds: dict[str, float | None]  # per mode, m, the bound on the hardest corners
 
     @property
     def verified_cost(self) -> float:
@@ -450,8 +492,8 @@ def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Eng
          sources=TUNABLE_SOURCES, epsilons=(0.02, 0.03, 0.05), gain_factors=(0.5, 1.0), refine_count: int = 16,
          seed: int = 1, max_chattering: float | None = None, base: ControllerParams | None = None,
          base_epsilon: float | None = None, hold: tuple[str, ...] = (), screen: str = "hardest",
-         paper_ratio: float = PAPER_RATIO, paper_seeds: int = PAPER_SEEDS, results: ResultsFile | None = None,
-         duration: float | None = None, chunk: int = 40) -> TuneResult:
+         paper_ratio: float = PAPER_RATIO, paper_seeds: int = PAPER_SEEDS, stress_error: float = STRESS_ERROR,
+         results: ResultsFile | None = None, duration: float | None = None, chunk: int = 40) -> TuneResult:
     """Search the tuning of ``modes`` (one, or both jointly) on ``engine`` (entered): stages 1-3
     of the module docstring.
 
@@ -470,6 +512,8 @@ def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Eng
     base = base or ControllerParams()
     full = {m: plant_runs(run_set, m) for m in modes}
     papers = {m: paper_runs(m, paper_seeds) if paper_ratio > 0 else [] for m in modes}
+    stress = {m: stress_runs(run_set, m) if stress_error > 0 else [] for m in modes}
+    stress_bounds = {m: stress_error * PAPER_BENCH[m] if stress[m] else None for m in modes}
     rows: dict[str, dict] = {}
     targets: dict[str, PaperTarget | None] = dict.fromkeys(modes)
     if paper_ratio > 0:
@@ -499,32 +543,35 @@ def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Eng
             chosen[m] = _hardest(draws[m], rows, keys, screen_draws)
     else:
         chosen = {m: draws[m][:screen_draws] for m in modes}
-    reduced = {m: [r for r in full[m] if _set_of({"label": r[0]}) != "monte carlo"] + chosen[m] + papers[m]
-               for m in modes}
+    reduced = {m: [r for r in full[m] if _set_of({"label": r[0]}) != "monte carlo"] + chosen[m] + stress[m]
+               + papers[m] for m in modes}
     joints = list(zip(*(grid(m, laws, sources, epsilons, gain_factors, base) for m in modes)))
-    scores, more_rows = evaluate(joints, reduced, engine, tables, bounds, results, duration, chunk, rows, targets)
+    scores, more_rows = evaluate(joints, reduced, engine, tables, bounds, results, duration, chunk, rows, targets,
+                                 stress_bounds)
     rows.update(more_rows)
     ranked = sorted(scores, key=JointScore.rank)
     more = refine([s.joint for s in ranked if s.refused is None], refine_count, random.Random(seed), set(joints),
                   hold)
     if more:
-        extra, extra_rows = evaluate(more, reduced, engine, tables, bounds, results, duration, chunk, rows, targets)
+        extra, extra_rows = evaluate(more, reduced, engine, tables, bounds, results, duration, chunk, rows, targets,
+                                     stress_bounds)
         rows.update(extra_rows)
         ranked = sorted(scores + extra, key=JointScore.rank)
     screens = {m: [label for label, _ in chosen[m]] for m in modes}
     finalists = [s for s in ranked if s.refused is None][:FINALISTS]
     if not finalists:
-        return TuneResult(modes, ranked, ranked[0], [], {}, None, screens, targets)
-    verified, full_rows = evaluate([s.joint for s in finalists], {m: full[m] + papers[m] for m in modes}, engine,
-                                   tables, bounds, results, duration, chunk, rows, targets)
+        return TuneResult(modes, ranked, ranked[0], [], {}, None, screens, targets, stress_bounds)
+    verified, full_rows = evaluate([s.joint for s in finalists], {m: full[m] + stress[m] + papers[m] for m in modes},
+                                   engine, tables, bounds, results, duration, chunk, rows, targets, stress_bounds)
     verified = sorted(verified, key=JointScore.rank)
     winner = verified[0]
     table, _ = tables.get(winner.joint[0])
     verification = {}
     for member in winner.members:
         m = member.candidate.controller.mode
-        verification[m] = summaries_by_set(m, [full_rows[k] for k in member.keys if _set_of(full_rows[k]) != PAPER_SET])
-    return TuneResult(modes, ranked, winner, verified, verification, table, screens, targets)
+        verification[m] = summaries_by_set(m, [full_rows[k] for k in member.keys
+                                               if _set_of(full_rows[k]) not in (PAPER_SET, STRESS_SET)])
+    return TuneResult(modes, ranked, winner, verified, verification, table, screens, targets, stress_bounds)
 
 
 # --- tuning files ------------------------------------------------------------------------------------
@@ -634,6 +681,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--base", metavar="FILE",
                     help="a tuning YAML (tuning_<mode>.yaml, config/hosm.yaml): the grid's centre and the "
                     "screen's pilot, its table's epsilon the pilot's (default: the shipped defaults)")
+    for option, field, unit in (("--alpha", "alpha", "m/s^3, SISO"), ("--alpha1", "alpha_1", "m/s^3, MIMO position"),
+                                ("--alpha2", "alpha_2", "Pa/s, MIMO pressure")):
+        ap.add_argument(option, type=float, default=None,
+                        help=f"{unit} gain of the base (default the base's: {getattr(ControllerParams(), field):g})")
     ap.add_argument("--hold", default="",
                     help=f"comma-separated knobs refinement keeps at the parent's: {', '.join(HOLDABLE)} "
                     "(default none)")
@@ -649,6 +700,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--paper-ratio", type=float, default=PAPER_RATIO,
                     help="on the paper's model, the paper's law's seed-mean chattering over the bound on a "
                     f"candidate's, at no more seed-mean max error (default {PAPER_RATIO:g}; 0: no such bound)")
+    ap.add_argument("--stress-error", type=float, default=STRESS_ERROR,
+                    help="the 32 corners at the slowest valve and the longest delay of the ranges must hold within "
+                    f"this factor of the paper's bench figure (1.38 mm SISO, 1.84 mm MIMO) (default {STRESS_ERROR:g}; "
+                    "0: not run)")
     ap.add_argument("--paper-seeds", type=int, default=PAPER_SEEDS,
                     help=f"noise seeds of the paper-model runs, 0 on (default {PAPER_SEEDS}, as "
                     "hosm-sim --plant paper --seeds 16)")
@@ -674,19 +729,27 @@ def _options(args) -> dict:
         raise ParameterError("--max-chattering", f"must be > 0 V, got {args.max_chattering:g}")
     if not (math.isfinite(args.paper_ratio) and args.paper_ratio >= 0):
         raise ParameterError("--paper-ratio", f"must be >= 0 (0: none), got {args.paper_ratio:g}")
+    if not (math.isfinite(args.stress_error) and args.stress_error >= 0):
+        raise ParameterError("--stress-error", f"must be >= 0 (0: none), got {args.stress_error:g}")
     if args.paper_seeds < 1:
         raise ParameterError("--paper-seeds", f"must be at least 1, got {args.paper_seeds}")
     hold = tuple(h for h in args.hold.split(",") if h)
     for name in hold:
         if name not in HOLDABLE:
             raise ParameterError("--hold", f"{name!r} is not one of {', '.join(HOLDABLE)}")
-    base, base_epsilon = None, None
+    base, base_epsilon = ControllerParams(), None
     if args.base:
         base, gains = read_tuning(args.base, "--base")
         try:
             base_epsilon = load_gain_table(gains).epsilon
         except (OSError, ValueError, HosmError) as exc:
             raise ParameterError("--base", f"its gain table {gains}: {exc}") from None
+    gains_given = {f: v for f, v in (("alpha", args.alpha), ("alpha_1", args.alpha1), ("alpha_2", args.alpha2))
+                   if v is not None}
+    try:
+        base = replace(base, **gains_given)
+    except ParameterError as exc:
+        raise ParameterError(OPTION_OF_FIELD.get(exc.name, exc.name), exc.message) from None
     epsilons = _list("--epsilons", args.epsilons, float)
     t_F = PRESETS["default"]["t_F"]
     if max(epsilons) >= t_F:
@@ -696,7 +759,7 @@ def _options(args) -> dict:
             "epsilons": epsilons, "gain_factors": _list("--gain-factors", args.gain_factors, float),
             "refine_count": args.refine, "seed": args.seed, "max_chattering": args.max_chattering,
             "base": base, "base_epsilon": base_epsilon, "hold": hold, "screen": args.screen,
-            "paper_ratio": args.paper_ratio, "paper_seeds": args.paper_seeds}
+            "paper_ratio": args.paper_ratio, "paper_seeds": args.paper_seeds, "stress_error": args.stress_error}
 
 
 def _bench(args, modes, run_set, options) -> int:
@@ -739,6 +802,9 @@ def _score_line(s: Score, target: PaperTarget | None) -> str:
         return f"refused: {s.candidate.describe()}"
     cost = f"{s.cost * 1e3:.3f} mm" if math.isfinite(s.cost) else "inf"
     paper = f", {_paper_text(s.paper, target)}" if s.paper is not None else ""
+    if s.stress_worst_m is not None:
+        paper += f", {STRESS_SET} " + (f"{s.stress_worst_m * 1e3:.3f} mm" if math.isfinite(s.stress_worst_m)
+                                       else "diverged")
     return (f"cost {cost:>10}, worst err {s.summary.worst_max_error_m * 1e3:.3f} mm, median chattering "
             f"{s.summary.median_chattering_v:.2f} V, {s.summary.diverged} diverged{paper}: {s.candidate.describe()}")
 
@@ -756,7 +822,7 @@ def _score_dict(s: Score) -> dict:
     """A candidate and its score, for ``--json``."""
     return {"epsilon_s": s.candidate.epsilon, **s.candidate.controller.__dict__, "cost_m": s.cost,
             "excess": s.excess, "refused": s.refused, "summary": s.summary.__dict__ if s.summary else None,
-            "paper": s.paper.__dict__ if s.paper else None}
+            "paper": s.paper.__dict__ if s.paper else None, "stress_worst_m": s.stress_worst_m}
 
 
 def _joint_dict(js: JointScore) -> dict:
@@ -764,10 +830,12 @@ def _joint_dict(js: JointScore) -> dict:
     return {"cost": js.cost, "excess": js.excess, "members": [_score_dict(m) for m in js.members]}
 
 
-def _cost_text(modes: tuple[str, ...], bounds: dict[str, float], targets: dict) -> str:
+def _cost_text(modes: tuple[str, ...], bounds: dict[str, float], targets: dict, stress_bounds: dict) -> str:
     """What the cost is, with the search's bounds."""
     def one(m: str) -> str:
         text = f"worst max error with median chattering <= {bounds[m]:g} V, no run diverged"
+        if stress_bounds.get(m) is not None:
+            text += f", the {STRESS_SET} within {stress_bounds[m] * 1e3:.3g} mm"
         target = targets.get(m)
         if target is not None:
             ref = target.reference
@@ -786,7 +854,7 @@ def _cost_text(modes: tuple[str, ...], bounds: dict[str, float], targets: dict) 
 def _report(result: TuneResult, bounds: dict[str, float], files) -> str:
     modes = result.modes
     lines = [f"hosm-tune: {'+'.join(modes)}: {len(result.scores)} candidates, cost = "
-             f"{_cost_text(modes, bounds, result.targets)}"]
+             f"{_cost_text(modes, bounds, result.targets, result.stress_bounds)}"]
     lines += [f"screen{f' ({m})' if len(modes) > 1 else ''}: the corners and {len(result.screen[m])} draws: "
               + ", ".join(label.split("/")[-1] for label in result.screen[m]) for m in modes]
     for i, s in enumerate(result.scores[:10]):
@@ -831,7 +899,7 @@ def _comment(result: TuneResult, mode: str, bounds: dict[str, float], run_set: R
     joint = (f"joint search {'+'.join(result.modes)}: cost {result.verified_cost:.3f}\n"
              if len(result.modes) > 1 else "")
     return (f"hosm-tune: {member.candidate.describe()}\n{command}\n{joint}"
-            f"cost ({_cost_text(result.modes, bounds, result.targets)}):\n"
+            f"cost ({_cost_text(result.modes, bounds, result.targets, result.stress_bounds)}):\n"
             f"{mode}: {member.cost * 1e3:.3f} mm over {result.verification[mode][-1].runs} runs, "
             f"plant {run_set.preset}, valve {run_set.valve_range[0]:g}-{run_set.valve_range[1]:g} Hz, "
             f"delay {run_set.delay_range[0]}-{run_set.delay_range[1]} periods, "
