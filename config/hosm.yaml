@@ -49,8 +49,8 @@ controller:
   ros__parameters:
     mode: siso                  # siso (eqs 31-32) | mimo (eqs 34-42)
     gains_file: gains_default.csv  # gain table: a path, or a file name in hosm_ros' config/
-    alpha: 390.0                # m/s^3, SISO switching gain, eq (32)
-    alpha_1: 225.0              # m/s^3, MIMO position switching gain, eq (41)
+    alpha: 520.0                # m/s^3, SISO switching gain, eq (32)
+    alpha_1: 300.0              # m/s^3, MIMO position switching gain, eq (41)
     alpha_2: 400000.0           # Pa/s, MIMO pressure switching gain, eq (41)
     sampling_period: 0.001      # s, T the gain table is checked against (1e-5 .. 0.1)
     u_max: 10.0                 # V, input limit +-u_max (0.1 .. 100)

@@ -1,8 +1,8 @@
-# hosm-tune: implicit, model, epsilon 30 ms, alpha_1 225 m/s^3, alpha_2 4e+05 Pa/s, implicit_horizon 0.02 s, pressure_horizon 0.015 s, model_cutoff 75 Hz
-# hosm-tune --mode both --laws implicit --sources model,filtered,levant,derivative --epsilons 0.03 --gain-factors 0.75,1,1.25 --refine 32 --hold epsilon
-# joint search siso+mimo: cost 0.796
-# cost (the larger of each mode's cost over its paper's bench figure (siso 1.38 mm, mimo 1.84 mm); siso's cost: worst max error with median chattering <= 2 V, no run diverged, and on the paper's model (16 seeds) mean max error <= 0.161 mm and mean chattering <= 2.01 V (the paper's law's 8.06 V / 4); mimo's cost: worst max error with median chattering <= 1.3 V, no run diverged, and on the paper's model (16 seeds) mean max error <= 0.220 mm and mean chattering <= 1.27 V (the paper's law's 5.06 V / 4)):
-# mimo: 1.464 mm over 232 runs, plant bench, valve 50-150 Hz, delay 0-2 periods, noise on
+# hosm-tune: implicit, model, epsilon 30 ms, alpha_1 300 m/s^3, alpha_2 4e+05 Pa/s, implicit_horizon 0.02 s, pressure_horizon 0.015 s, model_cutoff 75 Hz
+# hosm-tune --alpha 520 --alpha1 300 --laws implicit --sources model --epsilons 0.03 --gain-factors 0.75,1,1.25 --refine 16 --hold epsilon
+# joint search siso+mimo: cost 0.956
+# cost (the larger of each mode's cost over its paper's bench figure (siso 1.38 mm, mimo 1.84 mm); siso's cost: worst max error with median chattering <= 2 V, no run diverged, the hardest corners within 2.76 mm, and on the paper's model (16 seeds) mean max error <= 0.161 mm and mean chattering <= 2.01 V (the paper's law's 8.06 V / 4); mimo's cost: worst max error with median chattering <= 1.3 V, no run diverged, the hardest corners within 3.68 mm, and on the paper's model (16 seeds) mean max error <= 0.220 mm and mean chattering <= 1.27 V (the paper's law's 5.06 V / 4)):
+# mimo: 1.449 mm over 232 runs, plant bench, valve 50-150 Hz, delay 0-2 periods, noise on
 # paper model 0.150 mm, 1.17 V (4.3x)
 controller:
   ros__parameters:
@@ -14,6 +14,6 @@ controller:
     acceleration_cutoff: 200.0
     levant_lipschitz: 200.0
     model_cutoff: 75.0
-    alpha_1: 225.0
+    alpha_1: 300.0
     alpha_2: 400000.0
     gains_file: gains_default.csv

@@ -141,16 +141,16 @@ class ControllerParams:
     """Tuning of the controller (section 4.2 and 5.2 of the paper), SI units."""
 
     # The shipped tuning is what hosm-tune chose for both modes jointly over the extended
-    # Table 1 on the bench preset (config/tuning_siso.yaml and tuning_mimo.yaml hold its
-    # report; docs/tuning.md the command): the implicit law over a 20 ms horizon on the
-    # model acceleration with a 75 Hz velocity observer, alpha 390 and alpha_1 225
-    # (the paper's 520 and 150; ControllerParams(**PAPER_LAW) is the paper's controller).
+    # Table 1 on the bench preset (config/tuning_siso.yaml and tuning_mimo.yaml are its
+    # files, with the command; docs/tuning.md the search): the implicit law over a 20 ms
+    # horizon on the model acceleration with a 75 Hz velocity observer, alpha 520 and
+    # alpha_1 300. ControllerParams(**PAPER_LAW) is the paper's controller.
     mode: str = "siso"  # "siso" (eqs 31-32) or "mimo" (eqs 34-42)
-    alpha: float = 390.0  # m/s^3, SISO switching gain, eq (32)
+    alpha: float = 520.0  # m/s^3, SISO switching gain, eq (32)
     # m/s^3, MIMO position gain, eq (41). The paper's bench used 150; with this
     # simulator's valves, 150 loses the surface at the heavy Table 1 corners
     # (48 kg, low friction: up to 55 mm error in hosm-sweep with the explicit law).
-    alpha_1: float = 225.0
+    alpha_1: float = 300.0
     alpha_2: float = 4.0e5  # Pa/s, MIMO pressure gain, eq (41)
     sampling_period: float = 1.0e-3  # s
     u_max: float = 10.0  # V
