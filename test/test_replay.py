@@ -2,9 +2,11 @@
 docs/replay.md, and the comparison.
 
 A short lock-step run is recorded with ``hosm-bringup``; replayed with its own tuning,
-the commands are those recorded, bit for bit; replayed with ``-p alpha:=400.0``, they are
-those of the control law run off-line on the recorded states with alpha = 400 (an
-independent computation, :func:`test_ros2_cli.offline_commands`). Bad usage and a
+the commands are those recorded, bit for bit; replayed with ``-p implicit_horizon:=0.03``,
+they are those of the control law run off-line on the recorded states with that horizon
+(an independent computation, :func:`test_ros2_cli.offline_commands`). (Not alpha: the
+implicit law's switching gain only bounds its switching term, and while the surface is
+held a new alpha changes the commands by rounding only.) Bad usage and a
 parameter the controller refuses exit 2 naming the culprit.
 """
 
@@ -83,22 +85,24 @@ def test_the_same_tuning_gives_the_recorded_commands(run, tmp_path, ros_env_modu
     assert read_metadata(out)["hosm_ros"]["replay_of"] == str(run)
 
 
-def test_another_alpha_gives_the_law_off_line(run, tmp_path, ros_env_module):
-    out = tmp_path / "alpha400.mcap"
-    done = replay(ros_env_module, run, "-p", "alpha:=400.0", "--out", out)
+def test_another_horizon_gives_the_law_off_line(run, tmp_path, ros_env_module):
+    out = tmp_path / "h30.mcap"
+    done = replay(ros_env_module, run, "-p", "implicit_horizon:=0.03", "--out", out)
     assert done.returncode == 0, done.stderr[-3000:]
     messages = read_bag(run, ["/actuator/state", "/reference"])
     refs = {(r.header.stamp.sec, r.header.stamp.nanosec): r for r in messages["/reference"]}
     states = messages["/actuator/state"]
     started = json.loads(read_metadata(run)["hosm_ros"]["parameters"])["controller"]  # as hosm-bringup records
+    assert started["implicit_horizon"] != 0.03
     expected = offline_commands(states, [refs[(s.header.stamp.sec, s.header.stamp.nanosec)] for s in states],
-                                started, 0, 400.0)
+                                {**started, "implicit_horizon": 0.03}, None, 0.0)
     replayed = commands(out, "/replay/command")
     upto = compared(out, len(states))
     assert upto > 0
     assert [replayed.get(k) for k in range(upto)] == expected[:upto]
-    assert replayed != commands(run, "/actuator/command")
-    assert read_metadata(out)["hosm_ros"]["alpha"] == "400.0"
+    recorded = commands(run, "/actuator/command")
+    assert max(abs(replayed[k][0] - recorded[k][0]) for k in range(upto) if k in recorded) > 0.01  # V: it acts
+    assert read_metadata(out)["hosm_ros"]["implicit_horizon"] == "0.03"
 
 
 @pytest.mark.parametrize("args, why", [

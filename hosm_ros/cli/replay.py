@@ -11,7 +11,7 @@ Examples
 --------
 ::
 
-    hosm-replay bags/run.mcap -p alpha:=400.0 --compare
+    hosm-replay bags/run.mcap -p implicit_horizon:=0.03 --compare
     hosm-replay bags/run.mcap -p gains_file:=my_gains.csv --out bags/replay-mygains.mcap
     hosm-replay bags/run.mcap --params config/hosm.yaml -p mode:=mimo -p alpha_1:=250.0 --compare
 
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", metavar="FILE", help="the controller's parameter file (default: the bag's "
                                                      "params_file setting, else config/hosm.yaml)")
     ap.add_argument("-p", dest="overrides", action="append", default=[], metavar="NAME:=VALUE",
-                    help="change one controller parameter, e.g. -p alpha:=400.0 (m/s^3); repeatable")
+                    help="change one controller parameter, e.g. -p implicit_horizon:=0.03 (s); repeatable")
     ap.add_argument("--compare", action="store_true",
                     help="then print the comparison with the recorded commands (hosm-analyze --compare)")
     ap.add_argument("--out", metavar="REPLAYED.mcap",
