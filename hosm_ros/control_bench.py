@@ -28,6 +28,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from .cli.sim import PAPER
 from .core.batch import simulate_batch
 from .core.control import ACCELERATION_SOURCES, LAWS, PAPER_LAW, ControllerParams
 from .core.gains import PRESETS, compute_gain_table, load_gain_table
@@ -38,7 +39,7 @@ from .paths import config_file
 __all__ = ["main", "chattering_table", "smallest_epsilon"]
 
 EPSILONS = (5e-3, 7.5e-3, 10e-3, 15e-3, 20e-3, 25e-3, 30e-3, 40e-3)  # s, the grid of part 2
-HELD = {"siso": 1.38e-3, "mimo": 1.84e-3}  # m, the paper's bench max errors (sections 4.2, 5.2)
+HELD = {mode: PAPER[(mode, 32.0)]["max_error_m"] for mode in ("siso", "mimo")}  # m, the paper's bench max errors
 SOURCES = tuple(s for s in ACCELERATION_SOURCES if s != "truth")
 
 

@@ -121,6 +121,7 @@ from ..engine import (
 from ..paths import config_dir, config_file
 from . import json_text
 from .controller_options import OPTION_OF_FIELD
+from .sim import PAPER
 
 __all__ = ["main", "build_parser", "Candidate", "Score", "PaperFigures", "PaperTarget", "score", "grid", "refine",
            "evaluate", "tune", "paper_runs", "write_tuning", "read_tuning", "MAX_CHATTERING", "SOURCE_CONSTANT",
@@ -147,8 +148,8 @@ POSITION_GAIN = {"siso": "alpha", "mimo": "alpha_1"}
 # The knobs both modes' controllers read (ControllerParams has one of each): a joint search
 # (--mode both) gives them one value for both modes, as the controller's defaults must.
 SHARED_KNOBS = ("implicit_horizon", "acceleration_cutoff", "levant_lipschitz", "model_cutoff")
-# m, the paper's bench max errors (section 6: SISO 1.38 mm, MIMO 1.84 mm), the units of a joint cost.
-PAPER_BENCH = {"siso": 1.38e-3, "mimo": 1.84e-3}
+# m, the paper's bench max errors (hosm-sim's PAPER: SISO 1.38 mm, MIMO 1.84 mm), the units of a joint cost.
+PAPER_BENCH = {mode: PAPER[(mode, 32.0)]["max_error_m"] for mode in ("siso", "mimo")}
 KNOB_UNITS = {"alpha": "m/s^3", "alpha_1": "m/s^3", "alpha_2": "Pa/s", "implicit_horizon": "s",
               "pressure_horizon": "s", "acceleration_cutoff": "Hz", "levant_lipschitz": "m/s^3", "model_cutoff": "Hz"}
 # What --hold may name: epsilon and every knob refinement varies.
@@ -247,10 +248,6 @@ class Score:
     refused: str | None = None
     keys: tuple[str, ...] = ()
 
-    def rank(self) -> tuple[int, float, float]:
-        """The sort key: evaluated first, then cost, then excess."""
-        return (self.refused is not None, self.cost, self.excess)
-
 
 Joint = tuple  # of Candidate, one per mode of the search, sharing epsilon, law, source and SHARED_KNOBS
 
@@ -288,9 +285,9 @@ class JointScore:
         return (self.refused is not None, self.cost, self.excess)
 
 
-def _set_of(row: dict) -> str:
-    """The set of a run's row: the middle of its label ``mode/set/i``."""
-    return row["label"].split("/")[1]
+def _set_of(label: str) -> str:
+    """The set of a run: the middle of its label ``mode/set/i``."""
+    return label.split("/")[1]
 
 
 def score(candidate: Candidate, rows: list[dict], max_chattering: float, target: PaperTarget | None = None,
@@ -300,27 +297,21 @@ def score(candidate: Candidate, rows: list[dict], max_chattering: float, target:
     ``rows`` holds at least one bench run, the paper-model runs when ``target`` is
     given, the hardest corners when ``stress_bound`` (m, on their worst max error) is.
     """
-    bench = [r for r in rows if _set_of(r) not in (PAPER_SET, STRESS_SET)]
+    bench = [r for r in rows if _set_of(r["label"]) not in (PAPER_SET, STRESS_SET)]
     s = summarize(candidate.controller.mode, "screen", bench)
     excess = s.diverged + max(0.0, s.median_chattering_v - max_chattering) / max_chattering
     paper = stress = None
     if target is not None:
-        paper = paper_figures([r for r in rows if _set_of(r) == PAPER_SET])
+        paper = paper_figures([r for r in rows if _set_of(r["label"]) == PAPER_SET])
         excess += target.excess(paper)
     if stress_bound is not None:
-        stress = _worst_error([r for r in rows if _set_of(r) == STRESS_SET])
+        hard = summarize(candidate.controller.mode, STRESS_SET,
+                         [r for r in rows if _set_of(r["label"]) == STRESS_SET])
+        stress = math.inf if hard.diverged else hard.worst_max_error_m
         excess += max(0.0, stress - stress_bound) / stress_bound
     feasible = s.diverged == 0 and excess == 0.0 and math.isfinite(s.worst_max_error_m)
     return Score(candidate, s.worst_max_error_m if feasible else math.inf, excess, s, paper, stress,
                  keys=tuple(r["key"] for r in rows))
-
-
-def _worst_error(rows: list[dict]) -> float:
-    """m, the largest max error of ``rows``; infinite if a run diverged or has none."""
-    errors = [r["max_error_m"] for r in rows]
-    if any(r["diverged"] for r in rows) or not all(math.isfinite(e) for e in errors):
-        return math.inf
-    return max(errors)
 
 
 def _table(epsilon: float) -> GainTable:
@@ -527,7 +518,7 @@ def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Eng
         rows, _ = engine.run([c for cs in chunks.values() for c in cs], results)
         for m in modes:
             targets[m] = PaperTarget(paper_figures([rows[k] for c in chunks[m] for k, _, _ in c.runs]), paper_ratio)
-    draws = {m: [(label, plant) for label, plant in full[m] if _set_of({"label": label}) == "monte carlo"]
+    draws = {m: [(label, plant) for label, plant in full[m] if _set_of(label) == "monte carlo"]
              for m in modes}
     if screen == "hardest" and len(draws[modes[0]]) > screen_draws:
         pilot = tuple(Candidate(PRESETS["default"]["epsilon"] if base_epsilon is None else base_epsilon,
@@ -543,7 +534,7 @@ def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Eng
             chosen[m] = _hardest(draws[m], rows, keys, screen_draws)
     else:
         chosen = {m: draws[m][:screen_draws] for m in modes}
-    reduced = {m: [r for r in full[m] if _set_of({"label": r[0]}) != "monte carlo"] + chosen[m] + stress[m]
+    reduced = {m: [r for r in full[m] if _set_of(r[0]) != "monte carlo"] + chosen[m] + stress[m]
                + papers[m] for m in modes}
     joints = list(zip(*(grid(m, laws, sources, epsilons, gain_factors, base) for m in modes)))
     scores, more_rows = evaluate(joints, reduced, engine, tables, bounds, results, duration, chunk, rows, targets,
@@ -570,7 +561,7 @@ def tune(modes: tuple[str, ...], run_set: RunSet, screen_draws: int, engine: Eng
     for member in winner.members:
         m = member.candidate.controller.mode
         verification[m] = summaries_by_set(m, [full_rows[k] for k in member.keys
-                                               if _set_of(full_rows[k]) not in (PAPER_SET, STRESS_SET)])
+                                               if _set_of(full_rows[k]["label"]) not in (PAPER_SET, STRESS_SET)])
     return TuneResult(modes, ranked, winner, verified, verification, table, screens, targets, stress_bounds)
 
 
