@@ -85,6 +85,7 @@ from .bag.reader import (
     read_metadata,
     sample_from_cdr,
     signals_from_bag,
+    time_from_cdr,
 )
 from .bag.recover import BagFileError, McapScan, check_bag_file, read_summary
 from .core.metrics import Metrics, compute_metrics, rest_mask
@@ -223,15 +224,6 @@ def parse_settings(record: dict[str, str] | None) -> dict[str, Any]:
 
 # --- raw pass -----------------------------------------------------------------------
 
-_STAMP = {1: struct.Struct("<iI"), 0: struct.Struct(">iI")}  # by CDR endianness flag
-
-
-def _stamp_from_cdr(data: bytes) -> int:
-    """ns of ``header.stamp`` of a serialized message that starts with a std_msgs/Header."""
-    sec, nanosec = _STAMP[data[1] & 1].unpack_from(data, 4)
-    return sec * _NS + nanosec
-
-
 class _Raw:
     """Per topic, what the loop-health figures need: receive times, stamps, samples."""
 
@@ -253,7 +245,7 @@ class _Raw:
         if loop:
             self.log_ns.append(log_time)
             self.publish_ns.append(publish_time)
-            self.stamp_ns.append(_stamp_from_cdr(data))
+            self.stamp_ns.append(time_from_cdr(data))
             self.sample.append(sample_from_cdr(data))
 
 

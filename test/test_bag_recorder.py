@@ -236,6 +236,40 @@ def test_sigterm_closes_the_file_and_best_effort_clock_is_matched(node, tmp_path
     assert '/actuator/state: 300 messages, 0 missed (gaps)' in recorder.log
 
 
+@pytest.mark.parametrize('topics', ['[/actuator/state, /clock]', '[/actuator/state]'],
+                         ids=['clock recorded', 'clock not recorded'])
+def test_on_sim_time_a_message_is_logged_at_the_last_clock_received_before_it(node, tmp_path, topics):
+    """Log time on sim time: the /clock value in force when the message arrived (batched
+    takes must not change it), whether /clock is recorded or only listened to."""
+    recorder = Recorder(tmp_path, '-p', 'use_sim_time:=true', '-p', f'topics:={topics}')
+    pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)
+    clock_pub = node.create_publisher(Clock, '/clock', qos.CLOCK)
+    try:
+        recorder.wait_matched([pub])
+        deadline = time.monotonic() + MATCH_TIMEOUT
+        while clock_pub.get_subscription_count() < 2:  # the node's TimeSource and the recorder's
+            assert time.monotonic() < deadline, recorder.log
+            time.sleep(0.05)
+
+        def tick(k):
+            if k % 3 == 0:  # a clock every third sample: the others are logged at the last one
+                clock_pub.publish(Clock(clock=Time(nanosec=k * 1_000_000)))
+            pub.publish(stamped(ActuatorState(sample=k), k * 1_000_000))
+        publish_at_1khz(range(300), tick)
+        time.sleep(0.3)
+        rc = recorder.stop()
+    finally:
+        recorder.stop(signal.SIGKILL, timeout=5)
+        node.destroy_publisher(pub)
+        node.destroy_publisher(clock_pub)
+    assert rc == 0, recorder.log
+    with open(recorder.path, 'rb') as f:
+        logged = [(sample_from_cdr(m.data), m.log_time) for _, c, m in make_reader(f).iter_messages()
+                  if c.topic == '/actuator/state']
+    assert len(logged) == 300, recorder.log
+    assert logged == [(k, (k - k % 3) * 1_000_000) for k in range(300)]
+
+
 def test_exception_in_a_callback_still_leaves_a_valid_file(node, tmp_path):
     """A callback that raises ends the process (status 1) with the file closed."""
     path = tmp_path / 'crash.mcap'

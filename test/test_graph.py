@@ -91,6 +91,15 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
         assert np.array_equal(s[key], result.signals[key]), key
     assert np.array_equal(s["saturated"], result.signals["saturated"].astype(bool))
     assert np.array_equal(s["phase"], result.signals["phase"])
+    # The recorder's log time on sim time is the sim time at reception (the last /clock
+    # received before): the simulator publishes /clock = t_k, then state and truth k, and
+    # waits for command k before t_{k+1}, so these three are logged at their own stamps.
+    late = {}
+    for log_time, topic, _, data in bag_reader.iter_raw_messages(
+            bag, [bag_reader.STATE_TOPIC, bag_reader.TRUTH_TOPIC, bag_reader.COMMAND_TOPIC]):
+        if log_time != bag_reader.time_from_cdr(data):
+            late[topic] = late.get(topic, 0) + 1
+    assert not late, late
 
     # What a user types: hosm-analyze on the bag prints what hosm-sim printed.
     analyzed = json.loads(_run("hosm-analyze", "--json", str(bag), env=ros_env))

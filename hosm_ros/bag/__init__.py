@@ -21,6 +21,7 @@ from .reader import (
     read_metadata,
     sample_from_cdr,
     signals_from_bag,
+    time_from_cdr,
 )
 from .schema import SchemaNotFoundError, has_header_and_sample, message_definition
 from .writer import (
@@ -50,4 +51,5 @@ __all__ = [
     "read_metadata",
     "sample_from_cdr",
     "signals_from_bag",
+    "time_from_cdr",
 ]

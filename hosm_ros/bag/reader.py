@@ -65,10 +65,20 @@ _NS = 1_000_000_000
 _U32 = struct.Struct("<I")
 _U64 = {1: struct.Struct("<Q"), 0: struct.Struct(">Q")}  # by CDR endianness flag
 _U32_BY_FLAG = {1: _U32, 0: struct.Struct(">I")}
+_TIME = {1: struct.Struct("<iI"), 0: struct.Struct(">iI")}  # int32 sec, uint32 nanosec
 
 
 class BagReadError(McapError):
     """The file cannot be read as asked (no summary, truncated, not MCAP)."""
+
+
+def time_from_cdr(data: bytes) -> int:
+    """ns of the ``builtin_interfaces/Time`` a serialized message starts with: the
+    ``header.stamp`` of a message with a std_msgs/Header first, the time of a
+    ``rosgraph_msgs/Clock``. Read from the CDR bytes (4-byte encapsulation, ``int32
+    sec``, ``uint32 nanosec``) without decoding the message."""
+    sec, nanosec = _TIME[data[1] & 1].unpack_from(data, 4)
+    return sec * _NS + nanosec
 
 
 def sample_from_cdr(data: bytes) -> int:

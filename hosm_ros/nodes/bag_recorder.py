@@ -29,11 +29,14 @@ What it does
     publisher, with ``raw=True``: the CDR bytes go to
     :class:`hosm_ros.bag.BagWriter` unchanged (no deserialization), with the
     receive time as MCAP ``log_time`` and the DDS source timestamp as
-    ``publish_time``. Receive time is the node clock at reception: under
-    ``use_sim_time`` its ``now()`` (sim time, as rosbag2 records); otherwise the
-    node clock is the system clock, and the middleware's reception stamp on that
-    clock is used (free, and taken before any queueing). Each channel stores the
-    publishers' offered QoS (rosbag2 v9 YAML) and type hash.
+    ``publish_time``. Receive time is the node clock at reception, from the
+    middleware's reception stamp (system clock, taken when the sample arrived,
+    before any queueing): the node clock itself when it is the system clock; under
+    ``use_sim_time``, the simulated time at that instant, i.e. the value of the last
+    ``/clock`` message received before it (:class:`SimTimeAtReception`): what the
+    node's ``now()`` would read in a callback run on arrival (rosbag2 stamps with
+    ``now()`` in its callback). Each channel stores the publishers' offered QoS
+    (rosbag2 v9 YAML) and type hash.
 
 Cost
     A wait of the rclpy executor costs ~0.1 ms of Python, so the recorder avoids one
@@ -41,8 +44,11 @@ Cost
     queued on every subscription (up to :data:`DRAIN_MAX` each), then pauses
     :data:`BATCH_PAUSE` (:func:`spin_batched`). In the real-time graph (``make
     bench``, 2 cores: 5 topics at 1 kHz and ``/diagnostics``) that is 19-20 % of one
-    core, with no message lost. Under ``use_sim_time`` there is no pause (the log time
-    is ``now()`` at the take), which costs ~0.1 ms per message more.
+    core, with no message lost. The same under ``use_sim_time``: the log time comes
+    from the reception stamp, not from the time of the take. (Until 2026-12, the
+    log time there was ``now()`` at the take, so each message was taken at once: a
+    lock-step run's recorder took 90 % of a core, beside a loop of 40 % each in the
+    simulator and the controller, on 2 cores.)
 
 QoS
     keep last ``queue_depth``; reliable if every publisher seen offers reliable,
@@ -94,6 +100,7 @@ Write failures
 
 from __future__ import annotations
 
+import bisect
 import datetime
 import importlib
 import json
@@ -109,6 +116,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock as ClockMessage
 
 from hosm_ros.bag import (
     CHUNK_SIZE,
@@ -119,8 +127,10 @@ from hosm_ros.bag import (
     SchemaNotFoundError,
     has_header_and_sample,
     sample_from_cdr,
+    time_from_cdr,
 )
 from hosm_ros.bag.directory import MIN_SPLIT_SIZE, BagDirectoryWriter
+from hosm_ros.bag.reader import CLOCK_TOPIC
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import ERROR, OK, PERIOD, WARN, Diagnostics, Report, Window
@@ -132,8 +142,8 @@ GRAPH_PERIOD = 0.5  # s, steady clock: graph poll for the topics not subscribed 
 STATUS_PERIOD = 5.0  # s, steady clock: one status line (never per message)
 RECORDING_METADATA = "hosm_ros_recording"  # MCAP metadata record with the counts
 DRAIN_MAX = 500  # messages a callback takes from its queue after the one it was given
-# s, pause of the spin loop after each batch (not under use_sim_time): the messages of
-# every topic queue up meanwhile and are taken in one go (see spin_batched).
+# s, pause of the spin loop after each batch: the messages of every topic queue up
+# meanwhile and are taken in one go (see spin_batched).
 BATCH_PAUSE = 0.005
 _U32 = 0xFFFFFFFF  # MCAP's sequence field is a uint32
 
@@ -325,6 +335,64 @@ class _TopicStats:
         })
 
 
+def _batch(subscription, msg_type, record):
+    """``(on_message, drain)`` of a raw subscription: ``drain()`` records (``record(data,
+    info)``) what the subscription (``subscription()``) holds, up to :data:`DRAIN_MAX`,
+    without a wait; ``on_message`` records the message the executor hands over, then
+    drains."""
+    def drain():
+        handle = subscription().handle
+        with handle:
+            for _ in range(DRAIN_MAX):
+                taken = handle.take_message(msg_type, True)
+                if taken is None:
+                    break
+                record(*taken)
+
+    def on_message(data, info):
+        record(data, info)
+        drain()
+    return on_message, drain
+
+
+class SimTimeAtReception:
+    """The simulated time at an instant of the system clock, from the ``/clock`` messages.
+
+    :meth:`add` each ``/clock`` message, with its reception stamp (ns, system clock);
+    :meth:`at` an instant gives the time of the last ``/clock`` received at or before it
+    (0 before the first, as an rclpy clock on sim time reads before its first ``/clock``).
+
+    A message is taken after it was received, in a batch, and a ``/clock`` received
+    before it may still be queued: ``at`` first calls ``refresh`` (the ``/clock``
+    subscription's drain, which adds what it holds) when the instant is newer than the
+    newest ``/clock`` known. Messages taken in any order, topic by topic, so get the
+    same time as in reception order.
+    """
+
+    KEEP = 10_000  # /clock messages kept: 10 s at 1 kHz, far more than a queue holds
+
+    def __init__(self):
+        self.received: list[int] = []  # ns, system clock, ascending
+        self.sim: list[int] = []  # ns, sim time of each
+        self.refresh = None  # callable: take the queued /clock messages (add each)
+        self._trimmed = False
+
+    def add(self, received_ns: int, sim_ns: int) -> None:
+        self.received.append(received_ns)
+        self.sim.append(sim_ns)
+        if len(self.received) > 2 * self.KEEP:
+            del self.received[:-self.KEEP], self.sim[:-self.KEEP]
+            self._trimmed = True
+
+    def at(self, received_ns: int) -> int:
+        if self.refresh is not None and (not self.received or received_ns > self.received[-1]):
+            self.refresh()
+        i = bisect.bisect_right(self.received, received_ns)
+        if i:
+            return self.sim[i - 1]
+        return self.sim[0] if self._trimmed else 0
+
+
 class BagRecorder(Node):
     """Subscribes to the topics as they appear and appends their bytes to the MCAP file."""
 
@@ -340,9 +408,9 @@ class BagRecorder(Node):
         self._depth = v["queue_depth"]
         # ros_params refuses run-time changes of undeclared parameters: fixed for the run.
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
-        # Batching delays the take, not the reception stamp used as log time; under sim
-        # time the log time is now() at the take, so each message is taken at once.
-        self.batch_pause = 0.0 if self._sim_time else BATCH_PAUSE
+        # Batching delays the take, not the reception stamp the log time comes from.
+        self.batch_pause = BATCH_PAUSE
+        self._sim_clock = SimTimeAtReception() if self._sim_time else None
         try:
             if self._storage == "directory":
                 self._writer = BagDirectoryWriter(path, settings=settings,
@@ -386,6 +454,8 @@ class BagRecorder(Node):
                                                    clock=steady)
             self._window = Window()
             self.diagnostics = Diagnostics(self, "recording", self._report, hardware_id=str(path))
+            if self._sim_clock is not None and CLOCK_TOPIC not in self._topics:
+                self._tap_clock()
             self._on_graph_timer()
         except BaseException:
             self._writer.close()  # main() never gets this node: close the file here
@@ -468,20 +538,24 @@ class BagRecorder(Node):
         """
         add = self._writer.add
         topic = stats.topic
-        if self._sim_time:
-            now = self.get_clock().now
-
-            def log_time(info) -> int:
-                return now().nanoseconds
-        else:
-            # The node clock is the system clock: use the middleware's reception
-            # stamp (system clock, taken when the sample arrived, before any queueing).
-            def log_time(info) -> int:
+        sim_clock = self._sim_clock
+        if sim_clock is None:
+            # The node clock is the system clock: the reception stamp is the log time.
+            def log_time(data, info) -> int:
                 return info["received_timestamp"] or time.time_ns()
+        elif topic == CLOCK_TOPIC:
+            # A /clock message sets the sim time at its own reception.
+            def log_time(data, info) -> int:
+                sim = time_from_cdr(data)
+                sim_clock.add(info["received_timestamp"] or time.time_ns(), sim)
+                return sim
+        else:
+            def log_time(data, info) -> int:
+                return sim_clock.at(info["received_timestamp"] or time.time_ns())
 
         if stats.has_sample:
             def record(data, info):
-                add(topic, log_time(info), data, info["source_timestamp"],
+                add(topic, log_time(data, info), data, info["source_timestamp"],
                     (info["publication_sequence_number"] or 0) & _U32)
                 stats.count += 1
                 sample = sample_from_cdr(data)
@@ -493,24 +567,29 @@ class BagRecorder(Node):
                 stats.last_sample = sample
         else:
             def record(data, info):
-                add(topic, log_time(info), data, info["source_timestamp"],
+                add(topic, log_time(data, info), data, info["source_timestamp"],
                     (info["publication_sequence_number"] or 0) & _U32)
                 stats.count += 1
 
-        def drain():
-            handle = stats.subscription.handle
-            with handle:
-                for _ in range(DRAIN_MAX):
-                    taken = handle.take_message(msg_type, True)
-                    if taken is None:
-                        break
-                    record(*taken)
-
-        def on_message(data, info):
-            record(data, info)
-            drain()
+        on_message, drain = _batch(lambda: stats.subscription, msg_type, record)
         self._drains.append(drain)
+        if sim_clock is not None and topic == CLOCK_TOPIC:
+            sim_clock.refresh = drain
         return on_message
+
+    def _tap_clock(self) -> None:
+        """Under sim time with ``/clock`` not recorded: a subscription that only keeps the
+        sim time of each instant (best effort, which any publisher's offer matches)."""
+        add = self._sim_clock.add
+
+        def keep(data, info):
+            add(info["received_timestamp"] or time.time_ns(), time_from_cdr(data))
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth,
+                         reliability=ReliabilityPolicy.BEST_EFFORT)
+        on_message, drain = _batch(lambda: sub, ClockMessage, keep)
+        sub = self.create_subscription(ClockMessage, CLOCK_TOPIC, on_message, qos, raw=True)
+        self._drains.append(drain)
+        self._sim_clock.refresh = drain
 
     def drain(self) -> None:
         """Record what every subscription holds (up to :data:`DRAIN_MAX` each), without a

@@ -9,8 +9,9 @@ period (stamp = the sample instant, ``sample`` +1 each period) and the ground tr
 
 Timing (parameter ``timing``)
     ``lockstep``
-        Simulated time, as fast as the CPU allows: publish state k, ``/clock`` =
-        t_k and truth k (the state first: the loop waits on its answer), then wait
+        Simulated time, as fast as the CPU allows: publish ``/clock`` = t_k, state
+        k and truth k (the clock first, so that a recorder on sim time logs state k
+        at t_k; measured as fast as the state first, 2026-12), then wait
         (at most ``lockstep_timeout`` s of wall time) for the command answering
         sample k, step the plant with it, k += 1. The
         samples are t_k = k T from sim time 0, the instants of
@@ -303,8 +304,9 @@ class PlantSimulator(Node):
 
     # -- publishing ------------------------------------------------------------------
     def _publish(self, plant: Plant, k: int, stamp_ns: int, spin_until_ns: int = 0) -> int:
-        """State k (then /clock, truth k) of ``plant``; the state at ``spin_until_ns`` of the
-        system clock, spinning until then (0: at once). Returns when the state was out (ns)."""
+        """(/clock = t_k in lock-step, then) state k, then truth k, of ``plant``; the state at
+        ``spin_until_ns`` of the system clock, spinning until then (0: at once). Returns when
+        the state was out (ns)."""
         m = plant.measure()
         s = self._state
         set_stamp(s, stamp_ns)
@@ -312,12 +314,12 @@ class PlantSimulator(Node):
         s.position, s.velocity, s.pressure_p, s.pressure_n = m.position, m.velocity, m.pressure_p, m.pressure_n
         while time.time_ns() < spin_until_ns:
             pass
-        self.state_pub.publish(s)  # first: what the loop waits on
-        out_ns = time.time_ns()
-        if self.clock_pub is not None:
+        if self.clock_pub is not None:  # lock-step: the time is t_k before anything of sample k
             c = self._clock_msg
             c.clock.sec, c.clock.nanosec = s.header.stamp.sec, s.header.stamp.nanosec
             self.clock_pub.publish(c)
+        self.state_pub.publish(s)  # then what the loop waits on
+        out_ns = time.time_ns()
         tr = plant.truth()
         g = self._truth
         set_stamp(g, stamp_ns)
