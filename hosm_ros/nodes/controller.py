@@ -550,13 +550,14 @@ class Controller(LifecycleNode):
                        "safe command")
 
     def run(self, executor) -> None:
-        """Serve the subscriptions until shutdown: references, states and ``/clock``
-        waited on alone (see :mod:`hosm_ros.nodes.spinning`), each wait ending at the
-        state watchdog's deadline; the rest (diagnostics, parameter and lifecycle
-        services) by ``executor``."""
+        """Serve the subscriptions until shutdown: references and states waited on alone
+        (see :mod:`hosm_ros.nodes.spinning`), each wait ending at the state watchdog's
+        deadline; the rest (diagnostics, parameter and lifecycle services, and on sim
+        time the TimeSource's ``/clock``, which the law does not read: its clock is the
+        states' stamps) by ``executor``."""
         # The state first: a state and a burst of references ready together, the state is
         # answered first (its reference came a look-ahead earlier; lock-step defers if not).
-        hot = [self.state_sub, self.reference_sub] + [s for s in self.subscriptions if s.topic_name == "/clock"]
+        hot = [self.state_sub, self.reference_sub]
         self._hot = HotSubscriptions(self, hot, executor)
         if not self.lockstep:
             apply_realtime(self, self.values)

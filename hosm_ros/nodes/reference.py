@@ -15,8 +15,12 @@ Timing
         start = sim time 0, the instant of the simulator's sample 0, so that
         sample k's stamp equals state k's stamp to the nanosecond and its time
         is ``k * T`` as in ``hosm-sim``. Samples 0 .. lookahead go out at once;
-        each ``/actuator/state`` sample k then brings the samples up to k +
-        lookahead. (The states, not ``/clock``: the simulator waits for this
+        the newest ``/actuator/state`` sample k then brings the samples up to k +
+        lookahead, looked at after a pause of :data:`LOCKSTEP_PAUSE` of wall time
+        (a wake-up per state took a quarter of a core at 1.2 kHz; 5 ms hold the
+        look-ahead of 50 samples up to a loop of 10 kHz, and a faster loop is only
+        held back: the controller waits for its reference, the simulator for the
+        controller). (The states, not ``/clock``: the simulator waits for this
         node's state subscription before sample 0, and a reliable publisher
         delivers to every subscription it matched; a ``/clock`` subscription
         discovered late would miss ticks, and the loop would wait for a
@@ -62,7 +66,7 @@ from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
 from hosm_ros.diagnostics import OK, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import REALTIME_SPECS, HotSubscriptions, apply_realtime, run_node
+from hosm_ros.nodes.spinning import REALTIME_SPECS, SERVICE_PERIOD, HotSubscriptions, apply_realtime, run_node
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "reference"
@@ -70,6 +74,7 @@ NODE_NAME = "reference"
 # controller takes a burst in one go (~15 us a sample); bursts of 20 (20 ms) held the
 # answer to a state arriving meanwhile by ~0.3 ms, every 20 ms.
 PUBLISH_PERIOD = 0.005
+LOCKSTEP_PAUSE = PUBLISH_PERIOD  # s, wall: lock-step, the pause after each state handled
 LOOKAHEAD_SHARE = 0.75  # the look-ahead may use this share of the /reference queue
 # s: real time, the newest sample published less than this ahead of now is a WARN (the
 # loop is late by that much; the controller needs the sample before its state)
@@ -247,15 +252,17 @@ class ReferenceNode(Node):
 
     # -- spinning --------------------------------------------------------------------
     def run(self, executor) -> None:
-        """Until shutdown. Lock-step: the state subscription and the TimeSource's
-        ``/clock`` (1 message per sample each) waited on alone, see
-        :mod:`hosm_ros.nodes.spinning`. Real time: :meth:`_run_realtime`."""
+        """Until shutdown. Lock-step: the state subscription waited on alone (see
+        :mod:`hosm_ros.nodes.spinning`; the TimeSource's ``/clock``, with the rest, at
+        the executor's turns), then a pause of :data:`LOCKSTEP_PAUSE`. Real time:
+        :meth:`_run_realtime`."""
         if not self.lockstep:
             self._run_realtime(executor)
             return
-        clock = [s for s in self.subscriptions if s.topic_name == "/clock"]
-        self._hot = HotSubscriptions(self, [self._state_sub] + clock, executor)
-        self._hot.spin()
+        self._hot = HotSubscriptions(self, [self._state_sub], executor)
+        while True:
+            self._hot.spin_once(round(SERVICE_PERIOD * 1e9))
+            time.sleep(LOCKSTEP_PAUSE)
 
     def _run_realtime(self, executor) -> None:
         """Publish every ``PUBLISH_PERIOD``, half a sampling period off the T grid (the
