@@ -401,11 +401,14 @@ BUSY_PROCESSES = 2  # busy processes at normal priority beside the loaded runs (
 _SUMMARY = re.compile(r"\[plant_simulator\]: summary: .*?command latency p50 ([\d.]+) / p99 ([\d.]+) / max "
                       r"([\d.]+) ms")
 _STALLS = re.compile(r"own stalls (\d+)")
+# Its lock-step summary: the loop's own speed (sample 0 to the last, bring-up left out).
+_LOCKSTEP = re.compile(r"\[plant_simulator\]: summary: \d+ samples \(([\d.]+) s simulated\) in ([\d.]+) s wall")
 
 
 def _graph(timing: str, duration: float | None, bag: Path, seed: int = 0) -> dict:
-    """One ``hosm-bringup`` run: wall time, the bag's analysis, and in real time the
-    simulator's own state-to-command latency percentiles (ms) and stalls, from its summary."""
+    """One ``hosm-bringup`` run: wall time, the bag's analysis, and from the simulator's
+    summary, in real time its own state-to-command latency percentiles (ms) and stalls, in
+    lock-step the loop's speed (simulated s per wall s, bring-up left out)."""
     cmd = [sys.executable, "-m", "hosm_ros.bringup", "--mode", "siso", "--timing", timing, "--bag", str(bag),
            "--seed", str(seed)]
     if duration is not None:
@@ -416,10 +419,11 @@ def _graph(timing: str, duration: float | None, bag: Path, seed: int = 0) -> dic
     from .analysis import analyze_bag
 
     log = bag.with_suffix(".log").read_text(errors="replace")
-    m, stalls = _SUMMARY.search(log), _STALLS.search(log)
+    m, stalls, loop = _SUMMARY.search(log), _STALLS.search(log), _LOCKSTEP.search(log)
     return {"wall_s": wall, "analysis": analyze_bag(bag),
             "latency_ms": tuple(map(float, m.groups())) if m else None,
-            "own_stalls": int(stalls.group(1)) if stalls else None}
+            "own_stalls": int(stalls.group(1)) if stalls else None,
+            "loop_speed": float(loop.group(1)) / float(loop.group(2)) if loop else None}
 
 
 class BusyProcesses:
@@ -538,8 +542,10 @@ def main(argv: list[str] | None = None) -> int:
           f"(lock-step: 0); loaded-N beside {BUSY_PROCESSES} busy processes at normal priority; "
           + "; ".join(f"{name}: {load.describe()}" for name, load in loads.items()))
     print(format_report([(name, row["analysis"]) for name, row in rows.items()]))
-    lock = rows["lockstep"]["analysis"].metrics
-    print(f"lock-step run: {lock.duration_s / rows['lockstep']['wall_s']:.2f} x real time (wall clock, bring-up included)")
+    lock, speed = rows["lockstep"]["analysis"].metrics, rows["lockstep"]["loop_speed"]
+    print(f"lock-step run: the loop at {'n/a' if speed is None else f'{speed:.2f}'} x real time (the simulator's "
+          f"sample 0 to its last); {lock.duration_s / rows['lockstep']['wall_s']:.2f} x with bring-up and shutdown "
+          f"({rows['lockstep']['wall_s']:.1f} s for {lock.duration_s:.2f} s simulated)")
     if args.realtime_runs:
         print(against_floor(rows, loads, floors["tuned"]))
         spread = lockstep_spread(args.seeds)

@@ -493,16 +493,20 @@ class Controller(LifecycleNode):
 
     def _publish(self, state: ActuatorState, out, fault: int, start: float) -> None:
         """The command and status answering ``state``: the law's ``out``, or the safe
-        command with ``fault`` (``out`` None)."""
+        command with ``fault`` (``out`` None). The command goes out first, the status
+        is filled after it: the driver side waits for the one, only the recorder for the
+        other (its fields took a third of the 40 us before the command's publish)."""
         c = self._command
         c.header.stamp = state.header.stamp
         c.sample = state.sample
+        c.u_p, c.u_n = (out.u_p, out.u_n) if out is not None else SAFE_COMMAND
+        self.command_pub.publish(c)
+        compute_time = time.perf_counter() - start
         s = self._status
         s.header.stamp = state.header.stamp
         s.sample = state.sample
         s.fault = fault
         if out is not None:
-            c.u_p, c.u_n = out.u_p, out.u_n
             s.phase = out.phase
             s.tau, s.sigma, s.sigma_dot, s.sigma_ddot = out.tau, out.sigma, out.sigma_dot, out.sigma_ddot
             s.lambda_1, s.lambda_2, s.surface, s.sigma_2 = out.lambda_1, out.lambda_2, out.surface, out.sigma_2
@@ -510,7 +514,6 @@ class Controller(LifecycleNode):
                 out.u_p_unsaturated, out.u_n_unsaturated, out.saturated)
             self.counts["answered"] += 1
         else:
-            c.u_p, c.u_n = SAFE_COMMAND
             s.phase = PHASE_FAULT
             s.tau = s.sigma = s.sigma_dot = s.sigma_ddot = 0.0
             s.lambda_1 = s.lambda_2 = s.surface = s.sigma_2 = 0.0
@@ -519,9 +522,8 @@ class Controller(LifecycleNode):
             self.counts["safe"] += 1
             self.counts[FAULT_NAMES[fault]] += 1
         self._fault = fault
-        self.command_pub.publish(c)
-        s.compute_time = time.perf_counter() - start
-        self._compute_times.append(s.compute_time)
+        s.compute_time = compute_time
+        self._compute_times.append(compute_time)
         self.status_pub.publish(s)
 
     # -- the state watchdog ---------------------------------------------------------------
