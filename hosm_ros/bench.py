@@ -279,7 +279,8 @@ def middleware_costs(calls: int = 2000) -> None:
               f"an empty take {taken:.1f} us ({waited / taken:.0f} x)")
         node.destroy_node()
         # A turn of the executor over a loop node's other entities (parameter and lifecycle
-        # services, timers), and HotSubscriptions.peek_due, which decides whether one is needed.
+        # services, timers), and HotSubscriptions.service_requested, which decides whether one is
+        # needed (the due timers it runs itself).
         from .nodes.controller import NODE_NAME, Controller
         from .nodes.spinning import HotSubscriptions
 
@@ -289,10 +290,10 @@ def middleware_costs(calls: int = 2000) -> None:
         executor.add_node(controller)
         turn = p50(lambda: executor.spin_once(timeout_sec=0.0), 2 * PERIOD)
         hot = HotSubscriptions(controller, [], executor)
-        peek = p50(hot.peek_due, 2 * PERIOD)
+        peek = p50(hot.service_requested, 2 * PERIOD)
         hot.destroy()
         print(f"middleware: a turn of the rclpy executor over the controller node's entities p50 {turn:.0f} us "
-              f"({turn / taken:.0f} x an empty take); HotSubscriptions.peek_due over them {peek:.0f} us")
+              f"({turn / taken:.0f} x an empty take); HotSubscriptions.service_requested over them {peek:.0f} us")
         executor.remove_node(controller)
         controller.destroy_node()
     finally:

@@ -16,9 +16,9 @@ guard conditions ...): 0.45-0.7 ms of Python per call on these machines
 :class:`HotSubscriptions` keeps a wait set holding only the given subscriptions
 and the SIGINT guard condition (about 60 us per wait), takes every message they
 hold and calls each subscription's own callback; every :data:`SERVICE_PERIOD`
-it looks whether a timer of the node is due or a service has a request, and only
-then (or every :data:`FULL_TURN_PERIOD`) gives the node's executor a turn, so
-``ros2 param`` and the diagnostics timer still work. Callbacks are those given to
+it runs the node's due timers itself (the diagnostics timer) and looks whether a
+service has a request, and only then (or every :data:`FULL_TURN_PERIOD`) gives the
+node's executor a turn, so ``ros2 param`` still works. Callbacks are those given to
 ``create_subscription``: the node stays an ordinary rclpy node, and the executor
 alone would run it the same way, only slower.
 
@@ -47,7 +47,7 @@ from hosm_ros.diagnostics import percentile
 from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, set_realtime
 
-__all__ = ["HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
+__all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
            "init_rclpy", "format_percentiles", "freeze_startup_objects", "note_signals", "parse_cpu_list",
            "run_node", "set_realtime", "set_stamp", "try_shutdown"]
 
@@ -82,7 +82,7 @@ class HotSubscriptions:
         self._with_info = [s._callback_type == Subscription.CallbackType.WithMessageInfo for s in self._subs]
         self._node = node
         self._serviced = self._full_turn = time.monotonic()
-        self._peek: tuple[int, object] | None = None  # (services, wait set) of peek_due
+        self._peek: tuple[int, object] | None = None  # (services, wait set) of service_requested
 
     @property
     def subscriptions(self) -> list:
@@ -113,30 +113,45 @@ class HotSubscriptions:
         return count
 
     def serve(self) -> None:
-        """Every :data:`SERVICE_PERIOD`, let the node's executor serve the other entities
-        once if a timer of the node is due or one of its services has a request
-        (:meth:`peek_due`), and at least every :data:`FULL_TURN_PERIOD` whatever is
-        ready (guard conditions, waitables: served by any turn, so usually by the
-        diagnostics timer's, once a second). A turn of the executor costs 0.45-0.7 ms
-        of Python here, the peek a fraction of that (``make bench``); a loop with a
-        deadline calls this where it has time, and :meth:`spin_once` with ``serve`` false."""
+        """Every :data:`SERVICE_PERIOD`, run the node's due timers (the diagnostics', once a
+        second) and, if one of its services has a request or :data:`FULL_TURN_PERIOD` has
+        passed, give the node's executor a turn for the other entities (services, guard
+        conditions, waitables). At most one of the two per call: each costs a fraction
+        of a period, and a loop with a deadline calls this where it has time (and
+        :meth:`spin_once` with ``serve`` false elsewhere).
+
+        A due timer is run here as the executor runs it (``call_timer``, then its
+        callback), not by a turn: a turn of the executor costs 0.45-0.7 ms of Python
+        (``make bench``) on top of the callback; the controller's 1 Hz diagnostics took
+        1.0-1.7 ms by a turn, 0.7-1.0 ms run here (real-time graph, 2026-12-23), the
+        next state answered that much later."""
         now = time.monotonic()
         if now - self._serviced < SERVICE_PERIOD:
             return
         self._serviced = now
-        if now - self._full_turn >= FULL_TURN_PERIOD or self.peek_due():
-            self._full_turn = now  # any turn: the diagnostics timer's, once a second, is the usual one
+        if self.run_due_timers():
+            return
+        if now - self._full_turn >= FULL_TURN_PERIOD or self.service_requested():
+            self._full_turn = now
             self._executor.spin_once(timeout_sec=0.0)
 
-    def peek_due(self) -> bool:
-        """Whether a timer of the node is due or a service of it holds a request: the
-        work an executor turn would find, looked at without the executor."""
-        node = self._node
-        for timer in node.timers:
+    def run_due_timers(self) -> int:
+        """Run the callback of every timer of the node that is due (as the executor's
+        ``_take_timer`` does: ``call_timer`` sets its next instant); return how many ran."""
+        ran = 0
+        for timer in list(self._node.timers):
             left = timer.time_until_next_call()
-            if left is not None and left <= 0:
-                return True
-        services = list(node.services)
+            if left is None or left > 0:
+                continue  # canceled, or not due
+            with timer.handle:
+                timer.handle.call_timer()
+            timer.callback()
+            ran += 1
+        return ran
+
+    def service_requested(self) -> bool:
+        """Whether a service of the node holds a request, looked at without the executor."""
+        services = list(self._node.services)
         if not services:
             return False
         if self._peek is None or self._peek[0] != len(services):
