@@ -19,6 +19,7 @@ data_files = [
 ]
 for target, pattern in (('share/' + package_name + '/config', 'config/*.yaml'),
                         ('share/' + package_name + '/config', 'config/*.csv'),
+                        ('share/' + package_name + '/config', 'config/*.xml'),
                         ('share/' + package_name + '/launch', 'launch/*.py')):
     files = _files(pattern)
     if files:

@@ -76,7 +76,7 @@ from .core.errors import HosmError, ParameterError
 from .core.gains import load_gain_table
 from .core.plant import PLANT_PRESETS, PlantParams
 from .core.trajectory import Trajectory, TrajectoryParams
-from .paths import config_file
+from .paths import config_file, use_fastdds_profile
 
 __all__ = ["main", "build_parser", "NODES", "realtime_settings"]
 
@@ -491,6 +491,7 @@ class Bringup:
         import rclpy
         from rclpy.signals import SignalHandlerOptions
 
+        use_fastdds_profile()  # as the nodes' init_rclpy does: discovered as quickly
         rclpy.init(args=["--ros-args", "--disable-rosout-logs"],
                    signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node("_hosm_bringup", start_parameter_services=False)

@@ -1,11 +1,16 @@
-"""Where hosm_ros finds its installed data (gain tables, parameter files)."""
+"""Where hosm_ros finds its installed data (gain tables, parameter files, the Fast DDS profile)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-__all__ = ["config_dir", "config_file"]
+__all__ = ["FASTDDS_PROFILE", "FASTDDS_PROFILE_VARIABLE", "config_dir", "config_file", "use_fastdds_profile"]
+
+FASTDDS_PROFILE = "fastdds.xml"  # in config/: the participant profile of every hosm_ros node
+# The variable Fast DDS 2.14 (the Jazzy wheels) reads its XML profiles from (3.x reads
+# FASTDDS_DEFAULT_PROFILES_FILE instead); any other RMW ignores it.
+FASTDDS_PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 _SOURCE_CONFIG = Path(__file__).resolve().parent.parent / "config"
 
@@ -27,3 +32,21 @@ def config_file(name: str | os.PathLike) -> Path:
     if path.exists() or path.is_absolute():
         return path
     return config_dir() / path
+
+
+def use_fastdds_profile(environ=os.environ) -> str | None:
+    """Name ``config/fastdds.xml`` in ``environ`` for Fast DDS, unless a profile is named there.
+
+    Call before ``rclpy.init`` (the participant reads it as it is created), or on the
+    environment of a child process. The profile only repeats the participant's first
+    announcements for 3 s instead of 0.5 s: without it, processes started together
+    (``ros2 launch``) missed each other for up to 3.9 s, the next periodic announcement
+    (``config/fastdds.xml`` has the measurement). A user's own profile is left in
+    place (then its discovery settings apply). Returns the profile in effect, or None.
+    """
+    if not environ.get(FASTDDS_PROFILE_VARIABLE):
+        profile = config_dir() / FASTDDS_PROFILE
+        if not profile.is_file():
+            return None
+        environ[FASTDDS_PROFILE_VARIABLE] = str(profile)
+    return environ[FASTDDS_PROFILE_VARIABLE]

@@ -4,11 +4,18 @@
   at its period, with no turn of the node's executor (a turn costs 0.45-0.7 ms here).
 * A request to one of the node's services (``ros2 param`` asks its parameter services)
   is answered: ``serve`` sees it waiting and gives the executor a turn.
+* ``init_rclpy`` gives the participant the package's Fast DDS profile (counted on the
+  wire: its discovery announcements), unless the user named a profile.
 """
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -17,6 +24,7 @@ from rcl_interfaces.srv import ListParameters  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
 from hosm_ros.nodes.spinning import FULL_TURN_PERIOD, SERVICE_PERIOD, HotSubscriptions  # noqa: E402
+from hosm_ros.paths import FASTDDS_PROFILE_VARIABLE, use_fastdds_profile  # noqa: E402
 
 WAIT_NS = 5_000_000  # ns, each spin_once's wait (nothing to wait on: the timeout ends it)
 
@@ -80,3 +88,64 @@ def test_a_service_request_gets_an_executor_turn(context):
         hot.destroy()
         client_node.destroy_node()
         server.destroy_node()
+
+
+# --- discovery: the package's Fast DDS profile ------------------------------------------
+
+# Domain 101: conftest.py gives test runs 1-100 (test_diagnostics uses 101 too, not at the
+# same time). The port where participant 3 of that domain would take its discovery
+# datagrams (RTPS well-known ports: 7400 + 250 domain + 10 + 2 id); a ROS 2 participant
+# on LOCALHOST announces itself to those of participants 0-3 (Fast DDS's initial peers).
+PROBE_DOMAIN = 101
+PROBE_PORT = 7400 + 250 * PROBE_DOMAIN + 10 + 2 * 3
+WINDOW = 2.0  # s from the first announcement: Fast DDS alone sends 5-6 in its first 0.6 s
+
+
+def _announcements(init: str) -> int:
+    """Participant announcements (RTPS datagrams) one participant sends to PROBE_PORT in
+    the WINDOW after its first: a child process that calls ``init`` and waits."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", PROBE_PORT))
+        sock.settimeout(0.1)
+        env = {k: v for k, v in os.environ.items() if k != FASTDDS_PROFILE_VARIABLE}
+        env.update(ROS_DOMAIN_ID=str(PROBE_DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        child = subprocess.Popen([sys.executable, "-c", f"{init}\nimport rclpy, time\n"
+                                  "node = rclpy.create_node('announcer', start_parameter_services=False)\n"
+                                  "time.sleep(30)"], env=env)
+        counts: dict[bytes, list[float]] = {}  # RTPS GUID prefix -> arrival times
+        try:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline:
+                try:
+                    data = sock.recv(65536)
+                except socket.timeout:
+                    continue
+                if data[:4] == b"RTPS":
+                    counts.setdefault(data[8:20], []).append(time.monotonic())
+                if any(t[-1] - t[0] > WINDOW for t in counts.values()):
+                    break
+        finally:
+            child.kill()
+            child.wait()
+    assert counts, "no announcement came"
+    return max(sum(1 for t in times if t - times[0] <= WINDOW) for times in counts.values())
+
+
+def test_the_nodes_participant_keeps_announcing_itself_through_the_start_up():
+    """``init_rclpy`` names ``config/fastdds.xml``: 30 announcements 100 ms apart instead of
+    Fast DDS's 5 (then one every 3 s), so that processes started together find each other
+    (docs/realtime.md, "Discovery"); plain ``rclpy.init`` in the same conditions is the
+    control."""
+    ours = _announcements("from hosm_ros.nodes.spinning import init_rclpy\ninit_rclpy('announcer')")
+    plain = _announcements("import rclpy\nrclpy.init()")
+    assert plain <= 7, f"Fast DDS's defaults sent {plain} in {WINDOW} s: the probe counts something else"
+    assert ours >= 15, f"{ours} announcements in {WINDOW} s with the package's profile (plain rclpy: {plain})"
+
+
+def test_a_profile_the_user_named_is_kept(tmp_path):
+    mine = tmp_path / "mine.xml"
+    env = {FASTDDS_PROFILE_VARIABLE: str(mine)}
+    assert use_fastdds_profile(env) == str(mine) and env == {FASTDDS_PROFILE_VARIABLE: str(mine)}
+    env = {}
+    named = use_fastdds_profile(env)
+    assert named == env[FASTDDS_PROFILE_VARIABLE] and Path(named).name == "fastdds.xml" and Path(named).is_file()

@@ -44,6 +44,7 @@ from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 
 from hosm_ros.diagnostics import percentile
+from hosm_ros.paths import use_fastdds_profile
 from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, set_realtime
 
@@ -316,7 +317,9 @@ def note_signals() -> list[str]:
 def init_rclpy(name: str, args=None, **options) -> int:
     """``rclpy.init``; 0, or 2 with the reason on stderr when rcl refuses the command line
     (``-p alpha:=`` with no value, an unknown ``--ros-args`` flag): bad input, not a crash.
-    Any other failure of the middleware is raised."""
+    Any other failure of the middleware is raised. The participant gets the package's
+    Fast DDS profile unless one is named (:func:`~hosm_ros.paths.use_fastdds_profile`)."""
+    use_fastdds_profile()
     try:
         rclpy.init(args=args, **options)
     except _rclpy.RCLError as exc:  # a rule rcl cannot parse comes as the base class
