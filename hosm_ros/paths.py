@@ -38,11 +38,14 @@ def use_fastdds_profile(environ=os.environ) -> str | None:
     """Name ``config/fastdds.xml`` in ``environ`` for Fast DDS, unless a profile is named there.
 
     Call before ``rclpy.init`` (the participant reads it as it is created), or on the
-    environment of a child process. The profile only repeats the participant's first
-    announcements for 3 s instead of 0.5 s: without it, processes started together
-    (``ros2 launch``) missed each other for up to 3.9 s, the next periodic announcement
-    (``config/fastdds.xml`` has the measurement). A user's own profile is left in
-    place (then its discovery settings apply). Returns the profile in effect, or None.
+    environment of a child process. The profile changes two of Fast DDS's defaults
+    (``config/fastdds.xml`` has the measurements): the participant's first announcements
+    go on for 3 s instead of 0.5 s (processes started together, ``ros2 launch``, missed
+    each other for up to 3.9 s); every writer sends a heartbeat every 100 ms instead of
+    3 s (readers acknowledged the 1 kHz topics once a second, 1000 samples at a time, and
+    Fast DDS took 3-4.6 ms of the receive thread to release them: the controller missed
+    states). A user's own profile is left in place (then its settings apply). Returns the
+    profile in effect, or None.
     """
     if not environ.get(FASTDDS_PROFILE_VARIABLE):
         profile = config_dir() / FASTDDS_PROFILE

@@ -149,3 +149,60 @@ def test_a_profile_the_user_named_is_kept(tmp_path):
     env = {}
     named = use_fastdds_profile(env)
     assert named == env[FASTDDS_PROFILE_VARIABLE] and Path(named).name == "fastdds.xml" and Path(named).is_file()
+
+
+ACK_BURSTS = 3  # bursts of 20 samples, each waited for until acknowledged
+ACKER = """
+import sys, time
+{init}
+import rclpy
+from rclpy.duration import Duration
+from std_msgs.msg import Int64
+from hosm_ros import qos
+node = rclpy.create_node("acker", start_parameter_services=False)
+pub = node.create_publisher(Int64, "ack_probe", qos.STATE)
+deadline = time.monotonic() + 30.0
+while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+    time.sleep(0.01)
+time.sleep(0.5)  # the reader's first acknowledgments
+waits = []
+for burst in range({bursts}):
+    for i in range(20):
+        pub.publish(Int64(data=i))
+    start = time.monotonic()
+    acked = pub.wait_for_all_acked(Duration(seconds=10))
+    waits.append(time.monotonic() - start if acked else float("inf"))
+print(max(waits))
+"""
+
+
+def _longest_wait_for_acks(init: str, env: dict) -> float:
+    """s: the longest ``wait_for_all_acked`` of a publisher (a child process that calls
+    ``init``) after bursts of 20 samples on the loop's QoS, to a subscriber in another
+    process."""
+    reader = subprocess.Popen([sys.executable, "-c", (
+        "import rclpy, time\nfrom std_msgs.msg import Int64\nfrom hosm_ros import qos\n"
+        "rclpy.init()\nnode = rclpy.create_node('ack_reader', start_parameter_services=False)\n"
+        "node.create_subscription(Int64, 'ack_probe', lambda m: None, qos.STATE)\n"
+        "rclpy.spin(node)")], env=env)
+    try:
+        done = subprocess.run([sys.executable, "-c", ACKER.format(init=init, bursts=ACK_BURSTS)], env=env,
+                              capture_output=True, text=True, timeout=120)
+    finally:
+        reader.kill()
+        reader.wait()
+    assert done.returncode == 0, done.stderr[-2000:]
+    return float(done.stdout.split()[-1])
+
+
+def test_the_nodes_writers_are_acknowledged_within_their_heartbeat_period():
+    """A reliable writer's samples are released once acknowledged, and readers acknowledge
+    on a heartbeat: Fast DDS's 3 s period let the loop's topics go unacknowledged for a
+    thousand samples, then released them in one 3-4.6 ms batch (config/fastdds.xml). The
+    package's profile (100 ms) against plain ``rclpy.init`` (Fast DDS's 3 s)."""
+    env = {k: v for k, v in os.environ.items() if k != FASTDDS_PROFILE_VARIABLE}
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    ours = _longest_wait_for_acks("from hosm_ros.nodes.spinning import init_rclpy\ninit_rclpy('acker')", env)
+    plain = _longest_wait_for_acks("import rclpy\nrclpy.init()", env)
+    assert plain >= 1.0, f"plain rclpy's samples acknowledged within {plain:.3f} s: the probe measures something else"
+    assert ours < 0.5, f"with the package's profile the acknowledgment took {ours:.3f} s (plain: {plain:.3f} s)"
