@@ -19,7 +19,8 @@
    most turns: why the nodes spin before an instant, drain with takes and turn the
    executor only when it has work.
    **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
-   message types and QoS (``ActuatorState`` out, ``ValveCommand`` back): rate,
+   message types, QoS and Fast DDS profile (``config/fastdds.xml``; ``ActuatorState``
+   out, ``ValveCommand`` back): rate,
    losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
    ``rclpy.spin``, what rclpy does out of the box) and tuned the way the loop's
    nodes run (absolute deadlines and a spin to each,
@@ -506,6 +507,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--seeds: must be at least 1, got {args.seeds}")
     if args.draws < 0:
         ap.error(f"--draws: must be >= 0, got {args.draws}")
+    # Every process of the bench (floors, pong, graph) on the nodes' Fast DDS profile: the
+    # floor is the stack as the graph runs it (the profile is read once per process).
+    from .paths import use_fastdds_profile
+
+    use_fastdds_profile()
     if args.pong:
         return _pong(args.tuned)
     core()

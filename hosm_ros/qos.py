@@ -46,6 +46,9 @@ def _reliable(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATI
 # states to depth 10), and a lock-step loop runs as fast as the CPU allows.
 # 1000 samples (1 s at 1 kHz, about 100 kB) rides out such stalls; a
 # subscriber that keeps up sees no difference.
+# A writer's samples stay in its history until every reader has acknowledged them;
+# readers acknowledge on the writer's heartbeat, every 100 ms with config/fastdds.xml
+# (Fast DDS's 3 s let a full 1000 pile up, then released them in one 3-4.6 ms batch).
 PER_SAMPLE_DEPTH = 1000
 
 # /actuator/state, publisher (simulator or driver) and recorders.
