@@ -355,10 +355,16 @@ def _batch(subscription, msg_type, record):
     return on_message, drain
 
 
+def _received_ns(info: dict) -> int:
+    """ns, system clock: the middleware's reception stamp of a message (now if it gave none)."""
+    return info["received_timestamp"] or time.time_ns()
+
+
 class SimTimeAtReception:
     """The simulated time at an instant of the system clock, from the ``/clock`` messages.
 
-    :meth:`add` each ``/clock`` message, with its reception stamp (ns, system clock);
+    :meth:`add_clock` each raw ``/clock`` message (or :meth:`add` its reception stamp, ns
+    of the system clock, and its time);
     :meth:`at` an instant gives the time of the last ``/clock`` received at or before it
     (0 before the first, as an rclpy clock on sim time reads before its first ``/clock``).
 
@@ -376,6 +382,12 @@ class SimTimeAtReception:
         self.sim: list[int] = []  # ns, sim time of each
         self.refresh = None  # callable: take the queued /clock messages (add each)
         self._trimmed = False
+
+    def add_clock(self, data: bytes, info: dict) -> int:
+        """Add a raw ``/clock`` message (CDR ``data``, its message ``info``); its sim time (ns)."""
+        sim = time_from_cdr(data)
+        self.add(_received_ns(info), sim)
+        return sim
 
     def add(self, received_ns: int, sim_ns: int) -> None:
         self.received.append(received_ns)
@@ -542,16 +554,12 @@ class BagRecorder(Node):
         if sim_clock is None:
             # The node clock is the system clock: the reception stamp is the log time.
             def log_time(data, info) -> int:
-                return info["received_timestamp"] or time.time_ns()
+                return _received_ns(info)
         elif topic == CLOCK_TOPIC:
-            # A /clock message sets the sim time at its own reception.
-            def log_time(data, info) -> int:
-                sim = time_from_cdr(data)
-                sim_clock.add(info["received_timestamp"] or time.time_ns(), sim)
-                return sim
+            log_time = sim_clock.add_clock  # a /clock message sets the sim time at its own reception
         else:
             def log_time(data, info) -> int:
-                return sim_clock.at(info["received_timestamp"] or time.time_ns())
+                return sim_clock.at(_received_ns(info))
 
         if stats.has_sample:
             def record(data, info):
@@ -580,13 +588,9 @@ class BagRecorder(Node):
     def _tap_clock(self) -> None:
         """Under sim time with ``/clock`` not recorded: a subscription that only keeps the
         sim time of each instant (best effort, which any publisher's offer matches)."""
-        add = self._sim_clock.add
-
-        def keep(data, info):
-            add(info["received_timestamp"] or time.time_ns(), time_from_cdr(data))
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth,
                          reliability=ReliabilityPolicy.BEST_EFFORT)
-        on_message, drain = _batch(lambda: sub, ClockMessage, keep)
+        on_message, drain = _batch(lambda: sub, ClockMessage, self._sim_clock.add_clock)
         sub = self.create_subscription(ClockMessage, CLOCK_TOPIC, on_message, qos, raw=True)
         self._drains.append(drain)
         self._sim_clock.refresh = drain
