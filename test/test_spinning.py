@@ -101,14 +101,21 @@ PROBE_PORT = 7400 + 250 * PROBE_DOMAIN + 10 + 2 * 3
 WINDOW = 2.0  # s from the first announcement: Fast DDS alone sends 5-6 in its first 0.6 s
 
 
+def _env_without_profile(**extra: str) -> dict:
+    """This environment on this machine only, with no Fast DDS profile named (so that a
+    child's ``init`` alone decides which it gets), and ``extra``."""
+    env = {k: v for k, v in os.environ.items() if k != FASTDDS_PROFILE_VARIABLE}
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", **extra)
+    return env
+
+
 def _announcements(init: str) -> int:
     """Participant announcements (RTPS datagrams) one participant sends to PROBE_PORT in
     the WINDOW after its first: a child process that calls ``init`` and waits."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", PROBE_PORT))
         sock.settimeout(0.1)
-        env = {k: v for k, v in os.environ.items() if k != FASTDDS_PROFILE_VARIABLE}
-        env.update(ROS_DOMAIN_ID=str(PROBE_DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        env = _env_without_profile(ROS_DOMAIN_ID=str(PROBE_DOMAIN))
         child = subprocess.Popen([sys.executable, "-c", f"{init}\nimport rclpy, time\n"
                                   "node = rclpy.create_node('announcer', start_parameter_services=False)\n"
                                   "time.sleep(30)"], env=env)
@@ -200,8 +207,7 @@ def test_the_nodes_writers_are_acknowledged_within_their_heartbeat_period():
     on a heartbeat: Fast DDS's 3 s period let the loop's topics go unacknowledged for a
     thousand samples, then released them in one 3-4.6 ms batch (config/fastdds.xml). The
     package's profile (100 ms) against plain ``rclpy.init`` (Fast DDS's 3 s)."""
-    env = {k: v for k, v in os.environ.items() if k != FASTDDS_PROFILE_VARIABLE}
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = _env_without_profile()
     ours = _longest_wait_for_acks("from hosm_ros.nodes.spinning import init_rclpy\ninit_rclpy('acker')", env)
     plain = _longest_wait_for_acks("import rclpy\nrclpy.init()", env)
     assert plain >= 1.0, f"plain rclpy's samples acknowledged within {plain:.3f} s: the probe measures something else"
