@@ -157,21 +157,32 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     settings = analyzed["settings"]
     assert (settings["driver"], settings["daq"]) == ("hardware", "fake")
     assert "hardware_driver" in settings["parameters"] and "plant_simulator" not in settings["parameters"]
+    # What holds whatever the machine: the driver published every sample the board sent,
+    # and every command recorded is finite and within the valves' range.
+    board = re.search(r"fake_daq summary: (\d+) samples sent", text)
+    driver = re.search(r"summary: (\d+) samples published", text)
+    assert board and driver, text
+    assert int(driver.group(1)) == int(board.group(1)), text
     s = bag_reader.signals_from_bag(bag, hold_commands=True)
     total = len(s["sample"])
-    assert total > 0.5 * REALTIME_DURATION / T, text  # the board's samples, published by the driver
+    assert total > 0, text
     assert np.all(np.isfinite(s["u_p"])) and np.all(np.abs(s["u_p"]) <= 10.0)
+    assert np.all(np.isfinite(s["u_n"])) and np.all(np.abs(s["u_n"]) <= 10.0)
     answered = int(np.count_nonzero(s["answered"])) / total
     error = float(np.nanmax(np.abs(s["position"] - s["position_ref"])))
     loop = analyzed["loop_health"]
     in_period, trips = loop["driver_answered_in_period"], loop["driver_watchdog_trips"]
     skipped = loop["sample_gaps"] / (loop["states"] + loop["sample_gaps"])  # the board's overruns
-    figures = (f"hardware path: {total} states, {100 * skipped:.1f} % of the samples skipped, "
-               f"{100 * answered:.1f} % answered (recorded), driver: {100 * in_period:.1f} % in period, "
-               f"{trips} watchdog trips, max |error| {error * 1e3:.3f} mm")
+    figures = (f"hardware path: {total} states recorded of {driver.group(1)} published, "
+               f"{100 * skipped:.1f} % of the samples skipped, {100 * answered:.1f} % answered (recorded), "
+               f"driver: {100 * in_period:.1f} % in period, {trips} watchdog trips, max |error| {error * 1e3:.3f} mm")
     print(figures)
-    assert answered >= REALTIME_ANSWERED, text
+    # The rest needs a machine that let the loop (and the recorder below it) run: one CI
+    # run on a starved host answered 28 % in period, and its recorder, at SCHED_FIFO 20
+    # under the loop's 40, kept 1040 of 2896 states.
     require_held_loop(figures, skipped=skipped, in_period=in_period, watchdog_trips=trips)
+    assert total > 0.5 * REALTIME_DURATION / T, text  # the recorder kept most of the states
+    assert answered >= REALTIME_ANSWERED, text
     assert error < REALTIME_MAX_ERROR, text
 
 

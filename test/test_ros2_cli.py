@@ -68,6 +68,7 @@ INSTALL_TIMEOUT = 900  # s: install.sh builds ros2cli and composition_interfaces
 LAUNCH_TIMEOUT = 900  # s: one lock-step Figure 2 cycle (6049 samples) through launch
 STOP_TIMEOUT = 30  # s, SIGINT to exit
 CLI_TIMEOUT = 120  # s, one ros2 command
+SERVICE_CALL_TIMEOUT = 20  # s, one ros2 command that calls a node's service (ros2_call)
 HZ_SECONDS = 12.0  # s of ros2 topic hz (its start included)
 FAULT_INACTIVE = 7  # ControllerStatus.FAULT_INACTIVE
 NODE_MODULES = "hosm_ros.nodes."  # console scripts that are ROS nodes live here
@@ -120,6 +121,25 @@ def ros2(env: dict, *args: str, timeout: float = CLI_TIMEOUT, cwd=None) -> subpr
     """``ros2 ARGS`` to completion (stdout and stderr as text)."""
     return subprocess.run([shutil.which("ros2", path=env["PATH"]), *args], env=env, cwd=cwd,
                           capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def ros2_call(env: dict, *args: str) -> subprocess.CompletedProcess | None:
+    """``ros2 ARGS`` for a command that calls a node's service (param, lifecycle); None when
+    it has not returned within :data:`SERVICE_CALL_TIMEOUT`, for :func:`until` to try again.
+
+    Such a command can wait forever, as a user sees it do: ros2param and ros2lifecycle wait
+    for the reply with ``rclpy.spin_until_future_complete`` and no timeout, and rmw_fastrtps
+    drops the reply to a request when the server has not matched the client's reply reader
+    within the reply writer's ``max_blocking_time`` (100 ms): "failed to send response ...
+    client will not receive response" (rmw_fastrtps_shared_cpp/src/rmw_response.cpp,
+    ``__rmw_send_response``; ros2/rmw_fastrtps#842). One CI run waited 120 s in ``ros2 param
+    dump`` so. A command retried after one is a get, a dump, a set of the same value, or a
+    lifecycle set that checks its transition.
+    """
+    try:
+        return ros2(env, *args, timeout=SERVICE_CALL_TIMEOUT)
+    except subprocess.TimeoutExpired:
+        return None
 
 
 def until(what: str, attempt, timeout: float = DISCOVERY_TIMEOUT):
@@ -433,15 +453,15 @@ class TestRealTimeGraph:
 
     def test_param_get_and_a_bad_value_refused_with_its_range(self, realtime_graph):
         env, listener = realtime_graph["env"], realtime_graph["listener"]
-        got = until("ros2 param get /controller alpha",
-                    lambda: ros2(env, "param", "get", "--no-daemon", "--spin-time", "2", "/controller", "alpha").stdout)
+        get = ("param", "get", "--no-daemon", "--spin-time", "2", "/controller", "alpha")
+        got = until("ros2 param get /controller alpha", lambda: (d := ros2_call(env, *get)) and d.stdout)
         assert f"Double value is: {ControllerParams().alpha}" in got, got
         refused = until("ros2 param set /controller alpha -1.0", lambda: (lambda d: d.stdout + d.stderr
-                        if "Node not found" not in d.stdout + d.stderr else None)(
-            ros2(env, "param", "set", "--no-daemon", "--spin-time", "2", "/controller", "alpha", "-1.0")))
+                        if d and "Node not found" not in d.stdout + d.stderr else None)(
+            ros2_call(env, "param", "set", "--no-daemon", "--spin-time", "2", "/controller", "alpha", "-1.0")))
         assert "Setting parameter failed" in refused and "alpha" in refused, refused
         assert "1e-06" in refused and "1e+09" in refused or "range" in refused, refused  # the range named
-        after = ros2(env, "param", "get", "--no-daemon", "--spin-time", "2", "/controller", "alpha").stdout
+        after = until("ros2 param get /controller alpha, after", lambda: (d := ros2_call(env, *get)) and d.stdout)
         assert f"Double value is: {ControllerParams().alpha}" in after, after
         t0 = time.monotonic()
         until("commands after the refused change", lambda: len(listener.since(t0)[0]) > 100)
@@ -451,9 +471,18 @@ class TestRealTimeGraph:
         env, listener, procs = realtime_graph["env"], realtime_graph["listener"], realtime_graph["procs"]
 
         def lifecycle(*args):
+            unanswered = []
+
             def attempt():
-                d = ros2(env, "lifecycle", *args[:1], "--no-daemon", "--spin-time", "2", *args[1:])
+                d = ros2_call(env, "lifecycle", *args[:1], "--no-daemon", "--spin-time", "2", *args[1:])
+                if d is None:
+                    unanswered.append(args)
+                    return None
                 text = d.stdout + d.stderr
+                if unanswered and args[0] == "set" and "Unknown transition requested" in text:
+                    # A set whose reply was lost (ros2_call) made its transition: the node no
+                    # longer offers it. The state is checked with a get after each set below.
+                    return "Transitioning successful (found on a second try: the first reply was lost)"
                 return text if d.returncode == 0 and "not found" not in text.lower() else None
             return until(f"ros2 lifecycle {' '.join(args)}", attempt)
 
@@ -481,6 +510,7 @@ class TestRealTimeGraph:
 
         t2 = time.monotonic()
         assert "Transitioning successful" in lifecycle("set", "/controller", "activate")
+        assert "active [3]" in lifecycle("get", "/controller")
         until("commands after activate", lambda: len([c for c in listener.since(t2)[0] if c[2:] != (0.0, 0.0)]) > 100)
         assert procs["plant_simulator"].alive() and procs["controller"].alive()
 
@@ -538,13 +568,13 @@ def test_param_set_alpha_takes_effect_at_the_next_sample(cli_env, tmp_path):
                                             "-p", "wait_for_subscribers:=3", "-p", "settle_time:=0.5",
                                             "-p", "graph_timeout:=120.0")
         until("the lock-step loop running", lambda: len(listener.commands) > 50, timeout=180)
-        dumped = until("ros2 param dump /controller", lambda: ros2(
-            cli_env, "param", "dump", "--no-daemon", "--spin-time", "2", "/controller").stdout)
+        dumped = until("ros2 param dump /controller", lambda: (d := ros2_call(
+            cli_env, "param", "dump", "--no-daemon", "--spin-time", "2", "/controller")) and d.stdout)
         node_parameters = yaml.safe_load(dumped)["/controller"]["ros__parameters"]
         assert node_parameters["alpha"] == PAPER_LAW["alpha"]  # the law it was started with
         changed = until("ros2 param set /controller alpha 400.0", lambda: (lambda d: d.stdout
-                        if "Set parameter successful" in d.stdout else None)(
-            ros2(cli_env, "param", "set", "--no-daemon", "--spin-time", "2", "/controller", "alpha", "400.0")))
+                        if d and "Set parameter successful" in d.stdout else None)(
+            ros2_call(cli_env, "param", "set", "--no-daemon", "--spin-time", "2", "/controller", "alpha", "400.0")))
         assert changed
         t_set = time.monotonic()
         until("commands after the set", lambda: len(listener.since(t_set)[0]) > 500, timeout=120)
