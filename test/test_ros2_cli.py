@@ -471,12 +471,13 @@ class TestRealTimeGraph:
         env, listener, procs = realtime_graph["env"], realtime_graph["listener"], realtime_graph["procs"]
 
         def lifecycle(*args):
-            unanswered = []
+            unanswered = False
 
             def attempt():
+                nonlocal unanswered
                 d = ros2_call(env, "lifecycle", *args[:1], "--no-daemon", "--spin-time", "2", *args[1:])
                 if d is None:
-                    unanswered.append(args)
+                    unanswered = True
                     return None
                 text = d.stdout + d.stderr
                 if unanswered and args[0] == "set" and "Unknown transition requested" in text:
