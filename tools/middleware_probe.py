@@ -1,0 +1,168 @@
+#!/usr/bin/env python3
+# Copyright 2026 hosm_ros contributors
+# Licensed under the Apache License, Version 2.0
+"""Measurements of the middleware under the real-time graph, one command each.
+
+The figures of docs/realtime.md, "The 1 Hz silences" and "Stalls when a process joins".
+
+``heartbeat``: interleaved real-time runs with Fast DDS's 3 s writer heartbeat and with
+the shipped profile's 100 ms. Each round runs ``hosm-bringup --timing realtime`` (no bag)
+once per profile, in turn, so that both see the same host over the same minutes. The
+two profiles differ only in the heartbeat: the 3 s one is ``config/fastdds.xml`` with
+Fast DDS's default period put back (``FASTRTPS_DEFAULT_PROFILES_FILE`` names either).
+
+``joiners``: interleaved real-time runs alone and with ``ros2 param get /controller
+alpha`` called one after the other during the run: each call is a new process, a new
+DDS participant joining the graph (it needs ``ros2`` in the venv: ``make test`` installs
+it from ../shared/ros2-tools).
+
+Printed per run and per case: answered in period, the command latency p99 and max (the
+simulator's count), the states the controller missed, the driver-side watchdog trips,
+the simulator's own stalls, and the host's stolen CPU meanwhile.
+
+Run with the venv's interpreter, on a machine with nothing else running::
+
+    .venv/bin/python tools/middleware_probe.py heartbeat [--rounds 3] [--duration 6.05]
+    .venv/bin/python tools/middleware_probe.py joiners [--rounds 2] [--duration 20]
+"""
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+BIN = Path(sys.prefix) / "bin"
+PROFILE = REPO / "config" / "fastdds.xml"
+NS = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
+FASTDDS_DEFAULT_HEARTBEAT = (3, 0)  # s, ns: Fast DDS 2.14's WriterTimes::heartbeatPeriod
+JOIN_START = 3.0  # s after hosm-bringup starts: the loop is running (bring-up takes 2-3 s)
+CALL_TIMEOUT = 20.0  # s, one ros2 param get (it can wait forever on a dropped reply: README)
+
+SIM = re.compile(r"\[plant_simulator\].*summary: .*?answered in period \d+ \(([0-9.]+) %\).*?"
+                 r"watchdog timeouts (\d+).*?own stalls (\d+) \(([0-9.]+) ms\).*?"
+                 r"command latency p50 [0-9.]+ / p99 ([0-9.]+) / max ([0-9.]+)")
+CONTROLLER = re.compile(r"\[controller\].*summary: .*?missed state samples (\d+)")
+
+
+def profile_with_heartbeat(sec: int, nanosec: int, path: Path) -> Path:
+    """``config/fastdds.xml`` with every writer's heartbeat period set to ``sec`` s + ``nanosec`` ns."""
+    ET.register_namespace("", NS)
+    tree = ET.parse(PROFILE)
+    periods = tree.getroot().findall(f".//{{{NS}}}heartbeatPeriod")
+    if not periods:
+        sys.exit(f"middleware_probe: {PROFILE} has no heartbeatPeriod")
+    for period in periods:
+        period.find(f"{{{NS}}}sec").text = str(sec)
+        period.find(f"{{{NS}}}nanosec").text = str(nanosec)
+    tree.write(path, xml_declaration=True, encoding="UTF-8")
+    return path
+
+
+def stolen_jiffies() -> int:
+    """The host's stolen CPU time so far, all CPUs (/proc/stat, jiffies)."""
+    with open("/proc/stat") as f:
+        return int(f.readline().split()[8])
+
+
+def environment(profile: Path) -> dict:
+    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=str(profile), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", "93")
+    return env
+
+
+def join_repeatedly(env: dict, until: float, calls: list) -> None:
+    """``ros2 param get /controller alpha``, one after the other, from :data:`JOIN_START` s
+    until ``until`` (monotonic); append each one's outcome (True: answered) to ``calls``."""
+    time.sleep(JOIN_START)
+    while time.monotonic() < until - CALL_TIMEOUT / 4:
+        try:
+            done = subprocess.run([str(BIN / "ros2"), "param", "get", "--no-daemon", "--spin-time", "2",
+                                   "/controller", "alpha"], env=env, stdin=subprocess.DEVNULL,
+                                  capture_output=True, text=True, timeout=CALL_TIMEOUT)
+            calls.append(done.returncode == 0 and "Double value is" in done.stdout)
+        except subprocess.TimeoutExpired:
+            calls.append(False)
+
+
+def run(profile: Path, duration: float, log: Path, join: bool = False) -> dict:
+    """One real-time run of the graph on ``profile`` (with ``join``: beside ros2 CLI calls): its figures."""
+    env = environment(profile)
+    stolen = stolen_jiffies()
+    calls: list[bool] = []
+    joiner = None
+    if join:
+        joiner = threading.Thread(target=join_repeatedly, args=(env, time.monotonic() + duration, calls))
+        joiner.start()
+    proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "realtime", "--duration", f"{duration:g}",
+                           "--no-bag", "--log", str(log)],
+                          env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300 + duration)
+    if joiner is not None:
+        joiner.join()
+    text = proc.stderr + (log.read_text() if log.exists() else "")
+    sim, ctl = SIM.search(text), CONTROLLER.search(text)
+    if proc.returncode != 0 or not sim or not ctl:
+        sys.exit(f"middleware_probe: hosm-bringup failed (exit {proc.returncode}):\n{text[-3000:]}")
+    return {"in_period": float(sim.group(1)), "trips": int(sim.group(2)), "stalls": int(sim.group(3)),
+            "stalled_ms": float(sim.group(4)), "p99": float(sim.group(5)), "max": float(sim.group(6)),
+            "missed": int(ctl.group(1)), "stolen": stolen_jiffies() - stolen,
+            "calls": f"{sum(calls)} of {len(calls)} answered" if join else "-"}
+
+
+def span(runs: list[dict], key: str, fmt: str) -> str:
+    """``min-max`` of ``key`` over ``runs`` (one value when they are equal)."""
+    low, high = (f"{f(r[key] for r in runs):{fmt}}" for f in (min, max))
+    return low if low == high else f"{low}-{high}"
+
+
+def compare(cases: dict, rounds: int) -> None:
+    """Run each case of ``cases`` (name: keyword arguments of :func:`run`) ``rounds`` times,
+    interleaved; print each run, then a table by case."""
+    results = {name: [] for name in cases}
+    with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
+        for k in range(rounds):
+            for name, kwargs in cases.items():
+                r = run(log=Path(tmp) / "run.log", **kwargs)
+                results[name].append(r)
+                print(f"round {k + 1}, {name}: {r['in_period']:.2f} % in period, command latency p99 "
+                      f"{r['p99']:.3f} / max {r['max']:.1f} ms, controller missed {r['missed']} states, "
+                      f"{r['trips']} watchdog trips, simulator stalls {r['stalls']} ({r['stalled_ms']:.0f} ms), "
+                      f"ros2 calls: {r['calls']}, {r['stolen']} jiffies stolen", flush=True)
+    print("\n| case | runs | answered in period | command latency p99 | max | controller missed states "
+          "| watchdog trips |\n|---|---|---|---|---|---|---|")
+    for name, rs in results.items():
+        print(f"| {name} | {len(rs)} | {span(rs, 'in_period', '.2f')} % | {span(rs, 'p99', '.2f')} ms "
+              f"| {span(rs, 'max', '.1f')} ms | {span(rs, 'missed', 'd')} | {', '.join(str(r['trips']) for r in rs)} |")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    hb = sub.add_parser("heartbeat", help="Fast DDS's 3 s writer heartbeat against the shipped 100 ms")
+    hb.add_argument("--rounds", type=int, default=3, help="runs per profile (default 3)")
+    hb.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
+    jo = sub.add_parser("joiners", help="the graph alone against the graph beside ros2 param get calls")
+    jo.add_argument("--rounds", type=int, default=2, help="runs per case (default 2)")
+    jo.add_argument("--duration", type=float, default=20.0, help="s of each run (default 20)")
+    a = ap.parse_args(argv)
+    if a.what == "heartbeat":
+        with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
+            slow = profile_with_heartbeat(*FASTDDS_DEFAULT_HEARTBEAT, Path(tmp) / "3s.xml")
+            compare({"heartbeat 3 s (Fast DDS)": {"profile": slow, "duration": a.duration},
+                     "heartbeat 100 ms (shipped)": {"profile": PROFILE, "duration": a.duration}}, a.rounds)
+    else:
+        if not (BIN / "ros2").exists():
+            sys.exit(f"middleware_probe: no {BIN / 'ros2'}; make test installs it (HOSM_ROS2_TOOLS)")
+        compare({"alone": {"profile": PROFILE, "duration": a.duration},
+                 "beside ros2 param get": {"profile": PROFILE, "duration": a.duration, "join": True}}, a.rounds)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
