@@ -6,10 +6,13 @@
   is answered: ``serve`` sees it waiting and gives the executor a turn.
 * ``init_rclpy`` gives the participant the package's Fast DDS profile (counted on the
   wire: its discovery announcements), unless the user named a profile.
+* ``tools/middleware_probe.py heartbeat`` compares that profile with one that has Fast
+  DDS's heartbeat back: that one is acknowledged as plain Fast DDS is.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import socket
 import subprocess
@@ -212,3 +215,17 @@ def test_the_nodes_writers_are_acknowledged_within_their_heartbeat_period():
     plain = _longest_wait_for_acks("import rclpy\nrclpy.init()", env)
     assert plain >= 1.0, f"plain rclpy's samples acknowledged within {plain:.3f} s: the probe measures something else"
     assert ours < 0.5, f"with the package's profile the acknowledgment took {ours:.3f} s (plain: {plain:.3f} s)"
+
+
+def test_the_probe_s_slow_profile_has_fast_dds_s_heartbeat(tmp_path):
+    """``tools/middleware_probe.py`` puts Fast DDS's 3 s heartbeat back into a copy of
+    ``config/fastdds.xml``: a writer on that copy waits for its acknowledgments as one on
+    plain Fast DDS does (test above), though the copy is the package's profile otherwise."""
+    path = Path(__file__).resolve().parent.parent / "tools" / "middleware_probe.py"
+    spec = importlib.util.spec_from_file_location("middleware_probe", path)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    slow = probe.profile_with_heartbeat(*probe.FASTDDS_DEFAULT_HEARTBEAT, tmp_path / "slow.xml")
+    env = _env_without_profile(**{FASTDDS_PROFILE_VARIABLE: str(slow)})
+    waited = _longest_wait_for_acks("import rclpy\nrclpy.init()", env)
+    assert waited >= 1.0, f"acknowledged within {waited:.3f} s on {slow}: the 3 s heartbeat did not take"
