@@ -139,8 +139,10 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
                f"max |error| {error * 1e3:.3f} mm"
                f"{busy}")
     print(figures)
-    assert answered >= REALTIME_ANSWERED, figures + "\n" + text
+    # The answered share needs a machine that let the controller run: one run beside the
+    # load, with 99 overruns and 85 % in period, had 76 % answered.
     require_held_loop(figures, skipped=skipped / total, in_period=in_period / 100, watchdog_trips=trips)
+    assert answered >= REALTIME_ANSWERED, figures + "\n" + text
     assert error < REALTIME_MAX_ERROR, figures + "\n" + text
 
 
