@@ -159,12 +159,14 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     settings = analyzed["settings"]
     assert (settings["driver"], settings["daq"]) == ("hardware", "fake")
     assert "hardware_driver" in settings["parameters"] and "plant_simulator" not in settings["parameters"]
-    # What holds whatever the machine: the driver published every sample the board sent,
+    # What holds whatever the machine: every sample the board sent was published, or dropped
+    # by the driver as an overrun (test_hardware_driver's rule, 5 sent before it listened),
     # and every command recorded is finite and within the valves' range.
     board = re.search(r"fake_daq summary: (\d+) samples sent", text)
-    driver = re.search(r"summary: (\d+) samples published", text)
+    driver = re.search(r"summary: (\d+) samples published \(board gaps \d+, overruns (\d+)", text)
     assert board and driver, text
-    assert int(driver.group(1)) == int(board.group(1)), text
+    sent, accounted = int(board.group(1)), int(driver.group(1)) + int(driver.group(2))
+    assert sent - 5 <= accounted <= sent, text
     s = bag_reader.signals_from_bag(bag, hold_commands=True)
     total = len(s["sample"])
     assert total > 0, text
