@@ -6,6 +6,8 @@
   is answered: ``serve`` sees it waiting and gives the executor a turn.
 * ``init_rclpy`` gives the participant the package's Fast DDS profile (counted on the
   wire: its discovery announcements), unless the user named a profile.
+* After a signal, its SIGINT guard condition is destroyed only once rclpy's signal
+  thread has shut the context down (that thread still walks the guard conditions).
 * ``tools/middleware_probe.py heartbeat`` compares that profile with one that has Fast
   DDS's heartbeat back: that one is acknowledged as plain Fast DDS is.
 """
@@ -17,6 +19,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,7 +29,10 @@ rclpy = pytest.importorskip("rclpy")
 from rcl_interfaces.srv import ListParameters  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-from hosm_ros.nodes.spinning import FULL_TURN_PERIOD, SERVICE_PERIOD, HotSubscriptions  # noqa: E402
+from rclpy.executors import ExternalShutdownException  # noqa: E402
+
+from hosm_ros.nodes.spinning import (  # noqa: E402
+    FULL_TURN_PERIOD, SERVICE_PERIOD, SIGNAL_SHUTDOWN_TIMEOUT, HotSubscriptions)
 from hosm_ros.paths import FASTDDS_PROFILE_VARIABLE, use_fastdds_profile  # noqa: E402
 
 WAIT_NS = 5_000_000  # ns, each spin_once's wait (nothing to wait on: the timeout ends it)
@@ -102,6 +108,45 @@ def test_a_service_request_gets_an_executor_turn(context):
 PROBE_DOMAIN = 101
 PROBE_PORT = 7400 + 250 * PROBE_DOMAIN + 10 + 2 * 3
 WINDOW = 2.0  # s from the first announcement: Fast DDS alone sends 5-6 in its first 0.6 s
+
+
+SHUTDOWN_DELAY = 0.2  # s, the stand-in signal thread's delay before it shuts the context down
+
+
+@pytest.mark.parametrize("seen", [True, False], ids=["seen by spin_once", "pending"])
+def test_after_a_signal_the_guard_condition_outlives_the_signal_thread_s_walk(seen):
+    """On SIGINT rclpy's signal thread triggers the guard conditions, then shuts the
+    context down; ``destroy`` waits for the second, whether the node's wait saw the
+    trigger or it came after (the node was closing). A thread stands in for the signal
+    thread: trigger, then shutdown ``SHUTDOWN_DELAY`` s later (a destroy that did not
+    wait returns at once)."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("spinning_signal", context=ctx, start_parameter_services=False)
+    hot = HotSubscriptions(node, [], CountingExecutor())
+    try:
+        hot._sigint.trigger()
+        if seen:
+            with pytest.raises(ExternalShutdownException):
+                hot.spin_once(WAIT_NS, serve=False)
+        start = time.monotonic()
+        threading.Timer(SHUTDOWN_DELAY, lambda: rclpy.shutdown(context=ctx)).start()
+        hot.destroy()
+        waited = time.monotonic() - start
+        assert not ctx.ok(), "destroyed the guard condition while the context was up"
+        assert SHUTDOWN_DELAY <= waited < SIGNAL_SHUTDOWN_TIMEOUT, waited
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_without_a_signal_the_guard_condition_goes_at_once(context):
+    node = rclpy.create_node("spinning_no_signal", context=context, start_parameter_services=False)
+    hot = HotSubscriptions(node, [], CountingExecutor())
+    start = time.monotonic()
+    hot.destroy()  # the end of a run (the simulator's duration): the context stays up
+    assert time.monotonic() - start < 0.1 and context.ok()
+    node.destroy_node()
 
 
 def _env_without_profile(**extra: str) -> dict:

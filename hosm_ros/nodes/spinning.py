@@ -59,6 +59,9 @@ FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whateve
 # timed wait returns 50-100 us late.
 SPIN_TIME = 150e-6
 FOREVER = -1  # rcl_wait timeout: block until something is ready
+# s: how long HotSubscriptions.destroy waits, after a signal, for rclpy's signal thread to
+# shut the context down (it does so right after triggering the guard conditions)
+SIGNAL_SHUTDOWN_TIMEOUT = 1.0
 
 
 class HotSubscriptions:
@@ -84,6 +87,7 @@ class HotSubscriptions:
         self._node = node
         self._serviced = self._full_turn = time.monotonic()
         self._peek: tuple[int, object] | None = None  # (services, wait set) of service_requested
+        self._signalled = False  # the SIGINT guard condition has fired (see destroy)
 
     @property
     def subscriptions(self) -> list:
@@ -106,6 +110,7 @@ class HotSubscriptions:
         ws.add_guard_condition(self._sigint.handle)
         ws.wait(int(timeout_ns) if timeout_ns >= 0 else FOREVER)
         if ws.get_ready_entities("guard_condition") or not self._context.ok():
+            self._signalled = True
             raise ExternalShutdownException()
         ready = ws.get_ready_entities("subscription")
         count = self._take(ready) if ready else 0
@@ -192,7 +197,31 @@ class HotSubscriptions:
             self.spin_once(period_ns)
 
     def destroy(self) -> None:
+        """Destroy the SIGINT guard condition, after a signal only once rclpy's signal
+        thread is done with it.
+
+        On SIGINT or SIGTERM that thread triggers every SIGINT guard condition, walking
+        rclpy's list of them with no lock, and then shuts the contexts down (rclpy 7.1.3,
+        ``signal_handler.cpp``: ``trigger_guard_conditions``, then ``shutdown_contexts``).
+        Woken by the trigger, the node's thread could destroy this guard condition before
+        that walk was over. Nodes exited with SIGSEGV at Ctrl-C so: a controller's core
+        dump (2026-12-23) had the signal thread faulting in ``rcl_trigger_guard_condition``
+        while the main thread destroyed the node's publishers. After a signal (seen by
+        :meth:`spin_once`, or pending now), the guard condition is destroyed once the
+        context is down, at most :data:`SIGNAL_SHUTDOWN_TIMEOUT` s later."""
+        if self._context.ok() and (self._signalled or self._fired()):
+            deadline = time.monotonic() + SIGNAL_SHUTDOWN_TIMEOUT
+            while self._context.ok() and time.monotonic() < deadline:
+                time.sleep(0.001)
         self._sigint.destroy()
+
+    def _fired(self) -> bool:
+        """Whether the SIGINT guard condition has been triggered and not waited on yet."""
+        ws = self._wait_set
+        ws.clear_entities()
+        ws.add_guard_condition(self._sigint.handle)
+        ws.wait(0)
+        return bool(ws.get_ready_entities("guard_condition"))
 
 
 def freeze_startup_objects() -> None:
@@ -350,9 +379,9 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     from hosm_ros.core.errors import ParameterError  # the core stays import-light
 
     codes = {ParameterError: 2, **(errors or {})}
-    # A crash in native code (a node once exited with SIGSEGV on SIGINT in a full test
-    # run, not reproduced in 25 runs of the same test) prints every thread's Python
-    # stack on stderr, the node's log.
+    # A crash in native code prints every thread's Python stack on stderr, the node's log
+    # (how the SIGSEGV at SIGINT that HotSubscriptions.destroy now avoids showed itself:
+    # the main thread as "Thread", not "Current thread", the fault in a native one).
     faulthandler.enable()
     if init_rclpy(name, args):
         return 2
