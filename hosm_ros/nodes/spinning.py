@@ -49,6 +49,7 @@ from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, set_realtime
 
 __all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
+           "await_shutdown",
            "init_rclpy", "format_percentiles", "freeze_startup_objects", "note_signals", "parse_cpu_list",
            "run_node", "set_realtime", "set_stamp", "try_shutdown"]
 
@@ -210,9 +211,7 @@ class HotSubscriptions:
         :meth:`spin_once`, or pending now), the guard condition is destroyed once the
         context is down, at most :data:`SIGNAL_SHUTDOWN_TIMEOUT` s later."""
         if self._context.ok() and (self._signalled or self._fired()):
-            deadline = time.monotonic() + SIGNAL_SHUTDOWN_TIMEOUT
-            while self._context.ok() and time.monotonic() < deadline:
-                time.sleep(0.001)
+            await_shutdown(self._context, SIGNAL_SHUTDOWN_TIMEOUT)
         self._sigint.destroy()
 
     def _fired(self) -> bool:
@@ -222,6 +221,15 @@ class HotSubscriptions:
         ws.add_guard_condition(self._sigint.handle)
         ws.wait(0)
         return bool(ws.get_ready_entities("guard_condition"))
+
+
+def await_shutdown(context, timeout: float) -> bool:
+    """Wait at most ``timeout`` s for ``context`` to be shut down (by rclpy's signal
+    thread, after a signal); return whether it is."""
+    deadline = time.monotonic() + timeout
+    while context.ok() and time.monotonic() < deadline:
+        time.sleep(0.001)
+    return not context.ok()
 
 
 def freeze_startup_objects() -> None:
@@ -399,9 +407,13 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if rclpy.ok():
+        # A signal that shuts the context down can surface as another error: an RCLError
+        # while the node is being built, or, Python's KeyboardInterrupt pending inside a
+        # pybind11 call, "RuntimeError: Unable to convert call argument" from a take (a
+        # simulator at SIGINT, 2026-12-23), raised before rclpy's signal thread has shut
+        # the context down. Such an error is the end of the run once the context is down.
+        if not await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT):
             raise
-        # A signal shut the context down while the node was being built (RCLError).
     finally:
         if node is not None:
             if hasattr(node, "close"):
