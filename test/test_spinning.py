@@ -27,9 +27,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from rcl_interfaces.srv import ListParameters  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-
-from rclpy.executors import ExternalShutdownException  # noqa: E402
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
 
 from hosm_ros.nodes.spinning import (  # noqa: E402
     FULL_TURN_PERIOD, SERVICE_PERIOD, SIGNAL_SHUTDOWN_TIMEOUT, HotSubscriptions)
