@@ -297,10 +297,7 @@ class _BagScan:
         done = 0
         for i, scan in enumerate(self.scans):
             base = (i + 1) * self._STRIDE
-            report = None
-            if progress is not None:
-                def report(n: int, _size: int, done=done) -> None:
-                    progress(done + n, total)
+            report = None if progress is None else (lambda n, _size, done=done: progress(done + n, total))
             for channel_id, sequence, log_time, publish_time, data in scan.messages(report):
                 key = base + channel_id
                 if key not in self.channels:
@@ -327,10 +324,8 @@ def _scan(path: Path | list[Path], progress: Progress | None):
     counts: dict[int, int] = {}
     raw: dict[str, _Raw] = {}
     wanted: dict[int, tuple[str, bool, bool] | None] = {}
-    report = None
-    if progress is not None:
-        def report(done: int, size: int) -> None:
-            progress(SCAN_SHARE * (done / max(size, 1)), "scanning")  # never above SCAN_SHARE
+    report = None if progress is None else (  # never above SCAN_SHARE
+        lambda done, size: progress(SCAN_SHARE * (done / max(size, 1)), "scanning"))
     for channel_id, _, log_time, publish_time, data in scan.messages(report):
         counts[channel_id] = counts.get(channel_id, 0) + 1
         target = wanted.get(channel_id, False)
@@ -771,10 +766,7 @@ def export_csv(path: str | os.PathLike, directory: str | os.PathLike,
     decoders: dict[int, Any] = {}
     rows: dict[str, list[tuple[int, int, dict]]] = {}
     left_out: dict[str, str] = {}
-    report = None
-    if progress is not None:
-        def report(done: int, size: int) -> None:
-            progress(done / max(size, 1), "csv")
+    report = None if progress is None else (lambda done, size: progress(done / max(size, 1), "csv"))
     for channel_id, _, log_time, publish_time, data in scan.messages(report):
         decode = decoders.get(channel_id)
         channel = scan.channels.get(channel_id)

@@ -67,6 +67,23 @@ def node(request):
     rclpy.shutdown(context=context)
 
 
+@pytest.fixture(scope='module')
+def node_executor(request):
+    """As :func:`node`, with a single-threaded executor for the test to spin: ``(node, executor)``."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    n = rclpy.create_node(request.module.__name__.rpartition('.')[2], context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(n)
+    yield n, executor
+    executor.shutdown()
+    n.destroy_node()
+    rclpy.shutdown(context=context)
+
+
 # The executables that join the domain (setup.py's nodes and the commands that start them).
 _NODE_EXECUTABLES = {'plant_simulator', 'controller', 'reference', 'bag_recorder', 'bag_player',
                      'hardware_driver', 'fake_daq', 'hosm-bringup', 'hosm-replay'}

@@ -27,10 +27,9 @@ import numpy as np
 import pytest
 
 from messages import stamp_ns
-from test_hardware_driver import (  # noqa: F401 - node: the in-process node fixture
+from test_hardware_driver import (
     BIN, RT_NODE, RT_PRIORITY, RT_RECORDER, RT_REFERENCE, START_TIMEOUT, Proc, driver_args, driver_summary,
-    fake_daq_args,
-    free_udp_ports, node, stop_all,
+    fake_daq_args, free_udp_ports, stop_all,
 )
 
 T = 0.001  # s, the sampling period of every node here
@@ -232,13 +231,18 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     assert (first - last) * T > 1.0, (last, first)  # a restart takes seconds
 
     # The simulator's own record: the trip after the kill, from its diagnostics (the first
-    # ERROR "safe state" report; last_trip_silence_ms is that trip's silence).
+    # ERROR "safe state" report; last_trip_silence_ms is that trip's silence). Its command
+    # in force is the killed controller's last one: at or after the last one recorded
+    # (the recorder, below the loop's priority, may have lost the last few on a loaded
+    # machine), before the restart's first.
     statuses = [s_ for d in data['/diagnostics'] for s_ in d.status if s_.name == 'plant_simulator: loop']
     tripped = [st for st in statuses if _is_error(st.level) and 'safe state' in st.message
-               and last - 5 <= int(_values(st)['in_force_sample']) <= last]
+               and last - 5 <= int(_values(st)['in_force_sample']) < first]
     assert tripped, [(st.level, st.message) for st in statuses]
+    # The 1 Hz report went out during the run (half of them recorded at least: the
+    # recorder's losses again).
     wall = float(re.search(r'in ([\d.]+) s wall', s['text']).group(1))
-    assert len(statuses) >= wall - 2, (len(statuses), wall)  # the 1 Hz report went out during the run
+    assert len(statuses) >= wall / 2, (len(statuses), wall)
     silence = float(_values(tripped[0])['last_trip_silence_ms']) * 1e-3
     print(f'safe state {silence * 1e3:.3f} ms after the last command (bound {SIM_SAFE_BOUND * 1e3:g} ms)')
     assert COMMAND_TIMEOUT < silence <= SIM_SAFE_BOUND
@@ -298,6 +302,9 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
 STOP_AT = r'progress sample=(2[5-9]\d{2}|[3-9]\d{3}|\d{5,})\b'  # 2.5 s: in the middle rest at +125 mm
 STOPPED = 0.020  # s between SIGSTOP and SIGCONT: four times command_timeout
 AFTER_CONTINUE = 1.5  # s of run after SIGCONT
+# s after the progress line that sets the stop off within which the stop falls: the
+# line's period (0.2 s), the test's polling (0.05 s) and a loaded machine's delays
+STOP_WITHIN = 1.0
 # samples either side of the stop in which no 0 V may reach the plant: the stop's own
 # effects (the retraction, catching up) come within command_timeout of the continue; a
 # controller the machine holds up later is not the stop's
@@ -326,7 +333,7 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
             recorder.wait_for(pattern)
         procs.append(sim := _simulator(tmp_path, env, 'wait_for_subscribers:=3', 'graph_timeout:=60.0',
                                        'progress_period:=0.2', f'realtime_priority:={RT_PRIORITY}'))
-        sim.wait_for(STOP_AT, timeout=START_TIMEOUT + 30)
+        reached = int(sim.wait_for(STOP_AT, timeout=START_TIMEOUT + 30).group(1))
         os.kill(sim.proc.pid, signal.SIGSTOP)
         stopped = time.monotonic()
         time.sleep(STOPPED)
@@ -354,9 +361,14 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     assert int(re.search(r'held (\d+)', s['text']).group(1)) >= 1, s['text']
     data = read_bag(bag, ['/plant/truth', '/controller/status'])
     applied = [(g.sample, (g.u_p_applied, g.u_n_applied)) for g in data['/plant/truth']]
-    # The stop is the widest gap in the published samples (skipped, not published late).
+    # The stop is the widest gap in the published samples (skipped, not published late)
+    # after the progress line that set it off: on a loaded machine the host may have
+    # stopped the simulator for longer earlier (a stall of 31 samples at sample 2000 once
+    # passed for the stop).
     samples = np.array([k for k, _ in applied])
-    gap = int(np.argmax(np.diff(samples)))
+    near = np.flatnonzero((samples[:-1] >= reached) & (samples[:-1] < reached + STOP_WITHIN / T))
+    assert near.size, (reached, samples[-1])
+    gap = int(near[np.argmax(np.diff(samples)[near])])
     before, after = int(samples[gap]), int(samples[gap + 1])
     assert (after - before) * T >= STOPPED * 0.9, (before, after)
     # No 0 V reached the plant from before the stop until well after it: the last command
@@ -379,12 +391,12 @@ BAD = {20: (math.nan, 0.0), 40: (0.0, math.nan), 60: (math.inf, 0.0), 80: (0.0, 
        100: (10.5, 0.0), 120: (0.0, -10.5)}
 
 
-def test_simulator_rejects_bad_commands(node, tmp_path):
+def test_simulator_rejects_bad_commands(node_executor, tmp_path):
     """A stand-in controller answers each state with 1 V / -1 V; before six of them, a
     bad command for the same sample. None reaches the plant; all are counted."""
     from hosm_ros_msgs.msg import ActuatorState, PlantTruth, ValveCommand
     from hosm_ros import qos
-    node, executor = node
+    node, executor = node_executor
     env = dict(os.environ)
     answered, applied = [], []
     pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
@@ -426,12 +438,12 @@ def test_simulator_rejects_bad_commands(node, tmp_path):
 
 # --- (d) the driver's lifecycle ------------------------------------------------------------------
 
-def test_driver_lifecycle(node, tmp_path):
+def test_driver_lifecycle(node_executor, tmp_path):
     """autostart:=false; a fresh fake_daq for each phase, so that its summary tells what
     the board got in that phase; a stand-in controller answers every state with 1 V."""
     from hosm_ros_msgs.msg import ActuatorState, ValveCommand
     from hosm_ros import qos
-    test_node, executor = node
+    test_node, executor = node_executor
     env = dict(os.environ)
     target = f'hardware_driver_t{os.getpid()}_lc'
     daq_port, local_port = free_udp_ports(2)
@@ -539,11 +551,11 @@ def receivers(tmp_path_factory):
     assert codes == {'plant_simulator': 0, 'hardware_driver': 0}, [p.log for p in procs]
 
 
-def test_foreign_publisher_on_the_command_topic_is_reported(node, receivers):
+def test_foreign_publisher_on_the_command_topic_is_reported(node_executor, receivers):
     import rclpy
     from hosm_ros_msgs.msg import ValveCommand
     from hosm_ros import qos
-    test_node, executor = node
+    test_node, executor = node_executor
     diagnostics = Diagnostics(test_node)
     names = {'simulator': f'{receivers["simulator"]}: loop', 'driver': f'{receivers["driver"]}: loop'}
     try:
@@ -575,8 +587,8 @@ def test_foreign_publisher_on_the_command_topic_is_reported(node, receivers):
 
 
 @pytest.mark.parametrize('which', ['simulator', 'driver'])
-def test_command_timeout_is_checked_and_changed_at_run_time(node, receivers, which):
-    test_node, executor = node
+def test_command_timeout_is_checked_and_changed_at_run_time(node_executor, receivers, which):
+    test_node, executor = node_executor
     target = receivers[which]
     result = _set_parameter(test_node, executor, target, 'command_timeout', 0.0005)
     assert not result.successful

@@ -41,6 +41,7 @@ from hosm_ros.core.plant import plant_preset  # noqa: E402
 from hosm_ros.core.trajectory import Trajectory, TrajectoryParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
 from realtime_runs import REALTIME_MAX_ERROR, require_held_loop, same_metric  # noqa: E402
+from test_hardware_driver import driver_summary  # noqa: E402
 
 BIN = Path(sys.executable).parent
 T = 1e-3  # s, the sampling period of config/hosm.yaml
@@ -163,9 +164,9 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     # by the driver as an overrun (test_hardware_driver's rule, 5 sent before it listened),
     # and every command recorded is finite and within the valves' range.
     board = re.search(r"fake_daq summary: (\d+) samples sent", text)
-    driver = re.search(r"summary: (\d+) samples published \(board gaps \d+, overruns (\d+)", text)
-    assert board and driver, text
-    sent, accounted = int(board.group(1)), int(driver.group(1)) + int(driver.group(2))
+    assert board, text
+    driver = driver_summary(text)
+    sent, accounted = int(board.group(1)), driver["samples"] + driver["overruns"]
     assert sent - 5 <= accounted <= sent, text
     s = bag_reader.signals_from_bag(bag, hold_commands=True)
     total = len(s["sample"])
@@ -177,7 +178,7 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     loop = analyzed["loop_health"]
     in_period, trips = loop["driver_answered_in_period"], loop["driver_watchdog_trips"]
     skipped = loop["sample_gaps"] / (loop["states"] + loop["sample_gaps"])  # the board's overruns
-    figures = (f"hardware path: {total} states recorded of {driver.group(1)} published, "
+    figures = (f"hardware path: {total} states recorded of {driver['samples']} published, "
                f"{100 * skipped:.1f} % of the samples skipped, {100 * answered:.1f} % answered (recorded), "
                f"driver: {100 * in_period:.1f} % in period, {trips} watchdog trips, max |error| {error * 1e3:.3f} mm")
     print(figures)

@@ -6,6 +6,7 @@
     Figure 2 task with both moves, both graphs recorded by bag_recorder).
 (c) The driver's watchdog: commands stop, the board gets the safe command within the
     stated bound; invalid, early and superseded commands are counted, never written.
+    The board's own watchdog (fake_daq --watchdog) ends a stop of the driver's process.
 
 Every ROS process runs with the environment of conftest.py (LOCALHOST discovery, this
 run's domain); UDP stays on 127.0.0.1, on ports the kernel reports free.
@@ -357,11 +358,13 @@ class Proc:
         return self.stdout_path.read_text(errors='replace')
 
     def wait_for(self, pattern, timeout=START_TIMEOUT):
+        """The first match of ``pattern`` in the log, waited for up to ``timeout`` s."""
         deadline = time.monotonic() + timeout
-        while not re.search(pattern, self.log):
+        while not (match := re.search(pattern, self.log)):
             assert self.proc.poll() is None, f'{self.name} exited ({self.proc.returncode}):\n{self.log}'
             assert time.monotonic() < deadline, f'{self.name}: no {pattern!r} after {timeout} s:\n{self.log}'
             time.sleep(0.05)
+        return match
 
     def wait(self, timeout):
         try:
@@ -604,28 +607,12 @@ def test_driver_run_counts(loop_runs):
 
 # --- (c) the watchdog ------------------------------------------------------------------------
 
-@pytest.fixture(scope='module')
-def node():
-    """A node of this process on its own context, and an executor spinning it."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node('test_hardware_driver', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(n)
-    yield n, executor
-    executor.shutdown()
-    n.destroy_node()
-    rclpy.shutdown(context=context)
-
-
-def test_watchdog_writes_the_safe_command_when_commands_stop(node, tmp_path):
+def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_path):
     """A stand-in controller answers 500 states with 1 V, plus bad commands, then falls silent."""
     from hosm_ros_msgs.msg import ActuatorState, ValveCommand
     from hosm_ros import qos
 
-    node, executor = node
+    node, executor = node_executor
     env = dict(os.environ)
     daq_port, local_port = free_udp_ports(2)
     answered = []
@@ -708,6 +695,85 @@ def test_watchdog_writes_the_safe_command_when_commands_stop(node, tmp_path):
                     f'(board); bound not checked')
     assert silence['last'] <= SAFE_BOUND * 1e3, d['text']
     assert 0 < summary['safe_after_ms'][-1] <= SAFE_BOUND * 1e3, summary
+
+
+BOARD_WATCHDOG = 0.050  # s, fake_daq --watchdog: the longest the board holds a command unwatched
+DRIVER_STOPPED = 0.150  # s between SIGSTOP and SIGCONT of the driver: three times the board's watchdog
+
+
+def test_board_watchdog_ends_a_stop_of_the_driver_and_the_loop_takes_it_back(node_executor, tmp_path):
+    """SIGSTOP the driver (a stop of its whole process: nothing of it runs, its own watchdog
+    neither) for 150 ms beside a board watchdog of 50 ms: the board puts 0 V on the valves
+    once, during the stop; after SIGCONT the driver publishes again, the stand-in controller
+    answers and the board applies its commands (docs/realtime.md, "What the driver side
+    does through its own stop")."""
+    from hosm_ros_msgs.msg import ActuatorState, ValveCommand
+    from hosm_ros import qos
+
+    node, executor = node_executor
+    env = dict(os.environ)
+    daq_port, local_port = free_udp_ports(2)
+    answered = []
+    pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
+
+    def on_state(state):
+        msg = ValveCommand(sample=state.sample, u_p=1.0, u_n=-1.0)
+        msg.header.stamp = state.header.stamp
+        pub.publish(msg)
+        answered.append(time.monotonic())
+
+    def spin(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+
+    sub = node.create_subscription(ActuatorState, '/actuator/state', on_state, qos.STATE_LATEST)
+    procs = []
+    try:
+        procs.append(driver := Proc('hardware_driver', driver_args(daq_port, local_port, *RT_NODE), tmp_path, env))
+        driver.wait_for(r'board open')
+        deadline = time.monotonic() + START_TIMEOUT
+        while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
+            assert time.monotonic() < deadline, driver.log
+            executor.spin_once(timeout_sec=0.05)
+        procs.append(daq := Proc('fake_daq', fake_daq_args(daq_port, local_port, '--watchdog', str(BOARD_WATCHDOG),
+                                                           '--realtime-priority', str(RT_PRIORITY)),
+                                 tmp_path, env, stdout=True))
+        deadline = time.monotonic() + START_TIMEOUT
+        while len(answered) < 500:
+            assert time.monotonic() < deadline, driver.log + daq.log
+            executor.spin_once(timeout_sec=0.01)
+        os.kill(driver.proc.pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        spin(DRIVER_STOPPED)  # nothing to answer: the driver publishes nothing
+        os.kill(driver.proc.pid, signal.SIGCONT)
+        continued = time.monotonic()
+        spin(0.5)
+        codes = {'fake_daq': daq.stop()}
+        codes['hardware_driver'] = driver.stop()
+    finally:
+        stop_all(procs)
+        node.destroy_subscription(sub)
+        node.destroy_publisher(pub)
+    assert codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
+    d = driver_summary(driver.log)
+    board = json.loads(daq.out.strip().splitlines()[-1])
+    during = sum(stopped < t < continued for t in answered)
+    after = sum(t > continued for t in answered)
+    print(f'\nstopped {1e3 * (continued - stopped):.1f} ms; answers during {during}, after {after}\n'
+          f'driver {d["text"]}\nfake_daq: {board}')
+    assert during <= 2, during  # (a state on its way at the SIGSTOP)
+    # The board's watchdog ended the hold during the stop; a live driver writes every
+    # period and trips it nowhere else, unless the machine stopped the driver too.
+    assert board['watchdog_trips'] >= 1, board
+    sent = board['samples'] / max(board['samples'] + board['skipped'], 1)
+    if sent >= HELD_REAL_TIME:
+        assert board['watchdog_trips'] == 1, board
+    # The loop took the valves back: the driver published again, the stand-in answered,
+    # and those commands were applied.
+    assert after > 100, after
+    assert d['applied'] >= len(answered) - during - 10, d['text']
+    assert board['commands'] >= d['applied'], (d['text'], board)
 
 
 # --- start-up errors ------------------------------------------------------------------------------
