@@ -12,6 +12,7 @@ Every ROS process runs with the environment of conftest.py (LOCALHOST discovery,
 run's domain); UDP stays on 127.0.0.1, on ports the kernel reports free.
 """
 
+import contextlib
 import copy
 import json
 import math
@@ -22,6 +23,7 @@ import socket
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -607,44 +609,37 @@ def test_driver_run_counts(loop_runs):
 
 # --- (c) the watchdog ------------------------------------------------------------------------
 
-def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_path):
-    """A stand-in controller answers 500 states with 1 V, plus bad commands, then falls silent."""
+def _command(pub, state, u_p, u_n, sample=None):
+    """Publish on ``pub`` a command answering ``state`` (or ``sample``) with ``u_p``, ``u_n`` (V)."""
+    from hosm_ros_msgs.msg import ValveCommand
+    msg = ValveCommand(sample=state.sample if sample is None else sample, u_p=u_p, u_n=u_n)
+    msg.header.stamp = state.header.stamp
+    pub.publish(msg)
+
+
+@contextlib.contextmanager
+def stand_in_loop(node_executor, tmp_path, on_state, ready, board_args=()):
+    """``hardware_driver`` and ``fake_daq`` (the board, with ``board_args``), the test's node
+    as the controller: ``on_state(state, pub)`` for every state (``pub``: the command
+    publisher). Yields, once ``ready()``, a namespace with ``driver``, ``daq`` (the
+    processes) and ``spin(s)`` (the test's executor for ``s`` seconds); at the end of the
+    block stops the board, then the driver, their exit statuses in ``codes``."""
     from hosm_ros_msgs.msg import ActuatorState, ValveCommand
     from hosm_ros import qos
 
     node, executor = node_executor
     env = dict(os.environ)
     daq_port, local_port = free_udp_ports(2)
-    answered = []
     pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
+    sub = node.create_subscription(ActuatorState, '/actuator/state', lambda state: on_state(state, pub),
+                                   qos.STATE_LATEST)
 
-    def command(state, u_p, u_n, sample=None):
-        msg = ValveCommand(sample=state.sample if sample is None else sample, u_p=u_p, u_n=u_n)
-        msg.header.stamp = state.header.stamp
-        pub.publish(msg)
+    def spin(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
 
-    bad = {100: (math.nan, 0.0, None), 200: (10.5, 0.0, None), 300: (0.0, -11.0, None),
-           400: (2.0, 2.0, 'ahead'), 450: (2.0, 2.0, 'older')}
-    ahead = 10**9  # a sample number the driver will not publish during the test
-
-    def on_state(state):
-        if len(answered) >= 500:
-            return  # silent from here on
-        if len(answered) in bad:
-            u_p, u_n, kind = bad[len(answered)]
-            if kind == 'ahead':
-                command(state, u_p, u_n, sample=state.sample + ahead)
-            elif kind == 'older':
-                command(state, 1.0, -1.0)
-                command(state, u_p, u_n, sample=state.sample - 1)  # older than the one just applied
-                answered.append(state.sample)
-                return
-            else:
-                command(state, u_p, u_n)
-        command(state, 1.0, -1.0)
-        answered.append(state.sample)
-
-    sub = node.create_subscription(ActuatorState, '/actuator/state', on_state, qos.STATE_LATEST)
+    run = types.SimpleNamespace(spin=spin, codes=None)
     procs = []
     try:
         procs.append(driver := Proc('hardware_driver', driver_args(daq_port, local_port, *RT_NODE), tmp_path, env))
@@ -653,23 +648,51 @@ def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_
         while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
             assert time.monotonic() < deadline, driver.log
             executor.spin_once(timeout_sec=0.05)
-        procs.append(daq := Proc('fake_daq', fake_daq_args(daq_port, local_port, '--realtime-priority',
+        procs.append(daq := Proc('fake_daq', fake_daq_args(daq_port, local_port, *board_args, '--realtime-priority',
                                                            str(RT_PRIORITY)), tmp_path, env, stdout=True))
+        run.driver, run.daq = driver, daq
         deadline = time.monotonic() + START_TIMEOUT
-        while len(answered) < 500:
+        while not ready():
             assert time.monotonic() < deadline, driver.log + daq.log
             executor.spin_once(timeout_sec=0.01)
-        end = time.monotonic() + 0.5  # silence: the watchdog fires; states still flow
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.01)
-        driver.wait_for(r'safe command written', timeout=5.0)
-        codes = {'fake_daq': daq.stop()}
-        codes['hardware_driver'] = driver.stop()
+        yield run
+        run.codes = {'fake_daq': daq.stop()}
+        run.codes['hardware_driver'] = driver.stop()
     finally:
         stop_all(procs)
         node.destroy_subscription(sub)
         node.destroy_publisher(pub)
-    assert codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
+
+
+def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_path):
+    """A stand-in controller answers 500 states with 1 V, plus bad commands, then falls silent."""
+    answered = []
+    bad = {100: (math.nan, 0.0, None), 200: (10.5, 0.0, None), 300: (0.0, -11.0, None),
+           400: (2.0, 2.0, 'ahead'), 450: (2.0, 2.0, 'older')}
+    ahead = 10**9  # a sample number the driver will not publish during the test
+
+    def on_state(state, pub):
+        if len(answered) >= 500:
+            return  # silent from here on
+        if len(answered) in bad:
+            u_p, u_n, kind = bad[len(answered)]
+            if kind == 'ahead':
+                _command(pub, state, u_p, u_n, sample=state.sample + ahead)
+            elif kind == 'older':
+                _command(pub, state, 1.0, -1.0)
+                _command(pub, state, u_p, u_n, sample=state.sample - 1)  # older than the one just applied
+                answered.append(state.sample)
+                return
+            else:
+                _command(pub, state, u_p, u_n)
+        _command(pub, state, 1.0, -1.0)
+        answered.append(state.sample)
+
+    with stand_in_loop(node_executor, tmp_path, on_state, lambda: len(answered) >= 500) as run:
+        run.spin(0.5)  # silence: the watchdog fires; states still flow
+        run.driver.wait_for(r'safe command written', timeout=5.0)
+    driver, daq = run.driver, run.daq
+    assert run.codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
     d = driver_summary(driver.log)
     summary = json.loads(daq.out.strip().splitlines()[-1])
     print(f'\ndriver {d["text"]}\nfake_daq: {summary}')
@@ -707,55 +730,22 @@ def test_board_watchdog_ends_a_stop_of_the_driver_and_the_loop_takes_it_back(nod
     once, during the stop; after SIGCONT the driver publishes again, the stand-in controller
     answers and the board applies its commands (docs/realtime.md, "What the driver side
     does through its own stop")."""
-    from hosm_ros_msgs.msg import ActuatorState, ValveCommand
-    from hosm_ros import qos
-
-    node, executor = node_executor
-    env = dict(os.environ)
-    daq_port, local_port = free_udp_ports(2)
     answered = []
-    pub = node.create_publisher(ValveCommand, '/actuator/command', qos.COMMAND)
 
-    def on_state(state):
-        msg = ValveCommand(sample=state.sample, u_p=1.0, u_n=-1.0)
-        msg.header.stamp = state.header.stamp
-        pub.publish(msg)
+    def on_state(state, pub):
+        _command(pub, state, 1.0, -1.0)
         answered.append(time.monotonic())
 
-    def spin(seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.01)
-
-    sub = node.create_subscription(ActuatorState, '/actuator/state', on_state, qos.STATE_LATEST)
-    procs = []
-    try:
-        procs.append(driver := Proc('hardware_driver', driver_args(daq_port, local_port, *RT_NODE), tmp_path, env))
-        driver.wait_for(r'board open')
-        deadline = time.monotonic() + START_TIMEOUT
-        while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
-            assert time.monotonic() < deadline, driver.log
-            executor.spin_once(timeout_sec=0.05)
-        procs.append(daq := Proc('fake_daq', fake_daq_args(daq_port, local_port, '--watchdog', str(BOARD_WATCHDOG),
-                                                           '--realtime-priority', str(RT_PRIORITY)),
-                                 tmp_path, env, stdout=True))
-        deadline = time.monotonic() + START_TIMEOUT
-        while len(answered) < 500:
-            assert time.monotonic() < deadline, driver.log + daq.log
-            executor.spin_once(timeout_sec=0.01)
-        os.kill(driver.proc.pid, signal.SIGSTOP)
+    with stand_in_loop(node_executor, tmp_path, on_state, lambda: len(answered) >= 500,
+                       board_args=('--watchdog', str(BOARD_WATCHDOG))) as run:
+        os.kill(run.driver.proc.pid, signal.SIGSTOP)
         stopped = time.monotonic()
-        spin(DRIVER_STOPPED)  # nothing to answer: the driver publishes nothing
-        os.kill(driver.proc.pid, signal.SIGCONT)
+        run.spin(DRIVER_STOPPED)  # nothing to answer: the driver publishes nothing
+        os.kill(run.driver.proc.pid, signal.SIGCONT)
         continued = time.monotonic()
-        spin(0.5)
-        codes = {'fake_daq': daq.stop()}
-        codes['hardware_driver'] = driver.stop()
-    finally:
-        stop_all(procs)
-        node.destroy_subscription(sub)
-        node.destroy_publisher(pub)
-    assert codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
+        run.spin(0.5)
+    driver, daq = run.driver, run.daq
+    assert run.codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
     d = driver_summary(driver.log)
     board = json.loads(daq.out.strip().splitlines()[-1])
     during = sum(stopped < t < continued for t in answered)
