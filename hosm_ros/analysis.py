@@ -159,7 +159,9 @@ class LoopHealth:
     cpu_percent: dict[str, float]
     # The driver side's own count (plant_simulator or hardware_driver), from its last
     # /diagnostics report in the bag: the arrival its valves saw, not the recorder's
-    # (None without such a report). Answered in period = (applied - late) / published.
+    # (None without such a report). Answered in period = (applied - late) / published;
+    # hardware_driver's: / (applied + missing), the samples from its first applied command
+    # on (it publishes from configure on, before any controller answers).
     driver_answered_in_period: float | None
     driver_late: int | None
     driver_watchdog_trips: int | None
@@ -459,8 +461,11 @@ def _cpu_percent(reports: list[tuple[int, Any]], raw: dict[str, _Raw]) -> dict[s
     return {name: float(np.mean(v)) for name, v in sorted(shares.items())}
 
 
-# Keys of the driver side's /diagnostics totals (hosm_ros.diagnostics.count_values); the
-# simulator counts "published" samples, hardware_driver board "samples".
+# Keys of the driver side's /diagnostics totals (hosm_ros.diagnostics.count_values): the
+# simulator counts "published" samples (from sample 0, which waits for the controller);
+# hardware_driver counts board "samples" from configure on, answered or not, and
+# "missing" ones from its first applied command on, so that its answered share is of
+# applied + missing.
 _DRIVER_SENT = ("published_total", "samples_total")
 
 
@@ -470,14 +475,15 @@ def _driver_counts(reports: list[tuple[int, Any]]) -> tuple[float | None, int | 
     for log_ns, msg in reports:
         for status in msg.status:
             values = {kv.key: kv.value for kv in status.values}
-            sent = next((values[k] for k in _DRIVER_SENT if k in values), None)
-            if sent is not None and "applied_total" in values and (last is None or log_ns >= last[0]):
-                last = (log_ns, sent, values)
+            if any(k in values for k in _DRIVER_SENT) and "applied_total" in values \
+                    and (last is None or log_ns >= last[0]):
+                last = (log_ns, values)
     if last is None:
         return None, None, None
     try:
-        _, sent, v = last
-        sent, applied, late = int(sent), int(v["applied_total"]), int(v["late_total"])
+        v = last[1]
+        applied, late = int(v["applied_total"]), int(v["late_total"])
+        sent = int(v["published_total"]) if "published_total" in v else applied + int(v["missing_total"])
         trips = int(v["watchdog_trips_total"])
     except (KeyError, ValueError):
         return None, None, None

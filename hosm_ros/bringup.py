@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the driver side: the simulator (default) or hardware_driver (real time only)")
     ap.add_argument("--daq", choices=("fake",), default=None,
                     help="with --driver hardware: start fake_daq as the board (default: a real board)")
+    ap.add_argument("--board-watchdog", type=float, default=0.0, metavar="S",
+                    help="with --daq fake: s without any command after which the board applies 0 V itself "
+                         "(fake_daq --watchdog; 0, the default: none, the board holds the last command)")
     ap.add_argument("--plant", choices=tuple(sorted(PLANT_PRESETS)), default=None,
                     help="plant preset of the simulator or fake_daq (default: the parameter file's, bench)")
     ap.add_argument("--timing", choices=("lockstep", "realtime"), default="realtime",
@@ -313,6 +316,11 @@ class Bringup:
                                              "keeps the wall clock")
         if args.daq is not None and not self.hardware:
             raise ParameterError("--daq", "a board is for --driver hardware")
+        if not args.board_watchdog >= 0:
+            raise ParameterError("--board-watchdog", f"must be >= 0 s, got {args.board_watchdog}")
+        if args.board_watchdog and args.daq is None:
+            raise ParameterError("--board-watchdog", "is fake_daq's (--driver hardware --daq fake); a real board's "
+                                                     "watchdog is set on the board")
         if self.hardware and args.daq is None and (args.seed is not None or args.mass is not None
                                                    or args.plant is not None):
             raise ParameterError("--seed/--mass/--plant", "set the simulated plant: with a real board (no --daq "
@@ -374,6 +382,7 @@ class Bringup:
             board = resolved["hardware_driver"]
             overrides["fake_daq"] = {"port": board["daq_port"], "driver_port": board["local_port"],
                                      "duration": self.duration, "period": board["sampling_period"],
+                                     "watchdog": a.board_watchdog,
                                      **{k: v for k, v in (("seed", a.seed), ("mass", a.mass), ("plant", a.plant))
                                         if v is not None}}
         if self.bag is not None:
@@ -387,7 +396,8 @@ class Bringup:
                 seed = plant["seed"]
                 mass = a.mass if a.mass is not None else PlantParams.mass_nominal * float(plant["mass_factor"])
             settings = {
-                "mode": a.mode, "timing": a.timing, "driver": a.driver, "daq": a.daq, "duration_s": self.duration,
+                "mode": a.mode, "timing": a.timing, "driver": a.driver, "daq": a.daq,
+                "board_watchdog_s": a.board_watchdog if a.daq is not None else None, "duration_s": self.duration,
                 "seed": seed, "mass_kg": mass,
                 "gains_file": controller["gains_file"],
                 "params_file": str(self.params_file), "ros_domain_id": self.env["ROS_DOMAIN_ID"],

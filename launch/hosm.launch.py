@@ -3,6 +3,7 @@
 
     ros2 launch hosm_ros hosm.launch.py mode:=mimo timing:=lockstep bag:=bags/run.mcap
     ros2 launch hosm_ros hosm.launch.py driver:=hardware daq:=fake     # the hardware path, fake_daq as board
+    ros2 launch hosm_ros hosm.launch.py driver:=hardware daq:=fake board_watchdog:=0.05  # with a board watchdog
     ros2 launch hosm_ros hosm.launch.py plant:=paper                   # the paper's plant (model (1))
 
 Without ``bag:=``, each launch records a new ``bags/run-<time>.mcap`` (the recorder
@@ -49,7 +50,7 @@ def _may_set_fifo(priority: int) -> bool:
 def _graph(context):
     value = {name: LaunchConfiguration(name).perform(context)
              for name in ("mode", "timing", "duration", "bag", "record", "params", "realtime", "driver", "daq",
-                          "plant")}
+                          "plant", "board_watchdog")}
     if value["driver"] not in ("simulator", "hardware") or value["daq"] not in ("none", "fake"):
         raise ValueError(f"driver:={value['driver']} daq:={value['daq']}: driver is simulator or hardware, "
                          "daq none or fake")
@@ -57,6 +58,9 @@ def _graph(context):
     hardware = value["driver"] == "hardware"
     if hardware and lockstep:
         raise ValueError("driver:=hardware runs in real time only (timing:=realtime)")
+    if float(value["board_watchdog"]) and not (hardware and value["daq"] == "fake"):
+        raise ValueError(f"board_watchdog:={value['board_watchdog']} is fake_daq's (driver:=hardware daq:=fake); "
+                         "a real board's watchdog is set on the board")
     record = value["record"] == "true"
     params = value["params"]
     with open(value["realtime"]) as f:
@@ -95,7 +99,8 @@ def _graph(context):
         priority = realtime.get("hardware_driver", {}).get("realtime_priority", 0)
         clock = ExecuteProcess(cmd=[sys.executable, "-m", "hosm_ros.drivers.fake_daq", "--port",
                                     str(board["daq_port"]), "--driver-port", str(board["local_port"]),
-                                    "--duration", value["duration"], "--realtime-priority", str(priority)]
+                                    "--duration", value["duration"], "--realtime-priority", str(priority),
+                                    "--watchdog", value["board_watchdog"]]
                                + (["--plant", value["plant"]] if value["plant"] else []),
                                name="fake_daq", output="screen")
     else:
@@ -127,5 +132,8 @@ def generate_launch_description():
                               "parameter file's, bench)"),
         DeclareLaunchArgument("daq", default_value="none",
                               description="with driver:=hardware: fake (start fake_daq as the board) | none"),
+        DeclareLaunchArgument("board_watchdog", default_value="0.0",
+                              description="with daq:=fake: s without any command after which the board applies "
+                              "0 V itself (fake_daq --watchdog; 0: none)"),
         OpaqueFunction(function=_graph),
     ])

@@ -284,6 +284,25 @@ def holes_bag(path):
     return path
 
 
+def test_hardware_driver_s_answered_share_counts_from_its_first_applied_command():
+    """hardware_driver publishes from configure on, before any controller answers (1362 of
+    4362 samples in a launch of the hardware path): its share is of applied + missing,
+    the simulator's of the samples it published."""
+    from hosm_ros.analysis import _driver_counts
+
+    def report(name, **totals):
+        return DiagnosticArray(status=[DiagnosticStatus(
+            name=name, values=[KeyValue(key=f'{k}_total', value=str(v)) for k, v in totals.items()])])
+
+    driver = report('hardware_driver: loop', samples=4362, applied=3000, late=30, missing=20, watchdog_trips=1)
+    assert _driver_counts([(1, driver)]) == (pytest.approx(2970 / 3020), 30, 1)
+    simulator = report('plant_simulator: loop', published=3100, applied=3000, late=30, missing=20,
+                       watchdog_trips=0)
+    assert _driver_counts([(1, simulator)]) == (pytest.approx(2970 / 3100), 30, 0)
+    assert _driver_counts([(1, report('hardware_driver: loop', samples=10, applied=5, late=0,
+                                      watchdog_trips=0))]) == (None, None, None)  # no missing count: none
+
+
 def test_loop_health_counts_gaps_misses_and_latency(tmp_path):
     path = holes_bag(tmp_path / 'holes.mcap')
     a = analyze_bag(path)

@@ -151,19 +151,20 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     """``--driver hardware --daq fake``: hardware_driver and fake_daq instead of the
     simulator, with the same real-time settings, bag and exit status; it runs, the
     driver's states are answered and it tracks (loosely, as the simulator's run)."""
-    bag, text = _bringup(tmp_path, ros_env, "--driver", "hardware", "--daq", "fake", "--duration",
-                         str(REALTIME_DURATION), timeout=120)
+    bag, text = _bringup(tmp_path, ros_env, "--driver", "hardware", "--daq", "fake", "--board-watchdog", "0.05",
+                         "--duration", str(REALTIME_DURATION), timeout=120)
     assert "[bringup] started fake_daq" in text and "[bringup] started hardware_driver" in text, text
     assert "[bringup] started plant_simulator" not in text, text
     assert "[hardware_driver]" in text and "real time: SCHED_FIFO priority 40" in text, text
     analyzed = json.loads(_run("hosm-analyze", "--json", str(bag), env=ros_env))
     settings = analyzed["settings"]
-    assert (settings["driver"], settings["daq"]) == ("hardware", "fake")
+    assert (settings["driver"], settings["daq"], settings["board_watchdog_s"]) == ("hardware", "fake", 0.05)
+    assert "board watchdog 0.05 s" in text, text
     assert "hardware_driver" in settings["parameters"] and "plant_simulator" not in settings["parameters"]
     # What holds whatever the machine: every sample the board sent was published, or dropped
     # by the driver as an overrun (test_hardware_driver's rule, 5 sent before it listened),
     # and every command recorded is finite and within the valves' range.
-    board = re.search(r"fake_daq summary: (\d+) samples sent", text)
+    board = re.search(r"fake_daq summary: (\d+) samples sent.*board watchdog trips (\d+)", text)
     assert board, text
     driver = driver_summary(text)
     sent, accounted = int(board.group(1)), driver["samples"] + driver["overruns"]
@@ -186,6 +187,9 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     # run on a starved host answered 28 % in period, and its recorder, at SCHED_FIFO 20
     # under the loop's 40, kept 1040 of 2896 states.
     require_held_loop(figures, skipped=skipped, in_period=in_period, watchdog_trips=trips)
+    # A live driver writes the board every period: the board's own watchdog trips only in a
+    # stop of the driver's own (none on a quiet machine; the host's, on a loaded one).
+    assert int(board.group(2)) <= driver["own_stalls"], text
     assert total > 0.5 * REALTIME_DURATION / T, text  # the recorder kept most of the states
     assert answered >= REALTIME_ANSWERED, text
     assert error < REALTIME_MAX_ERROR, text
@@ -194,6 +198,8 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
 @pytest.mark.parametrize("args, option", [
     (("--driver", "hardware", "--timing", "lockstep"), "--driver"),
     (("--daq", "fake"), "--daq"),
+    (("--driver", "hardware", "--board-watchdog", "0.05"), "--board-watchdog"),  # a real board's is its own
+    (("--driver", "hardware", "--daq", "fake", "--board-watchdog", "-1"), "--board-watchdog"),
     (("--rt-priority", "25"), "--rt-priority"),  # not above the reference's 30 (config/realtime.yaml)
 ])
 def test_bringup_refuses_a_driver_or_priority_it_cannot_run(args, option, tmp_path, ros_env):

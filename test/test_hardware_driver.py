@@ -419,9 +419,11 @@ def driver_summary(log):
         'samples': r'(\d+) samples published', 'board_gaps': r'board gaps (\d+)', 'overruns': r'overruns (\d+)',
         'applied': r'commands applied (\d+)', 'late': r'\(late (\d+)\)', 'ignored': r'ignored (\d+)',
         'ahead': r'ahead (\d+)', 'rejected': r'rejected (\d+)',
-        'timeouts': r'watchdog timeouts (\d+)', 'safe_writes': r'safe writes (\d+)',
+        'timeouts': r'watchdog timeouts (\d+)', 'own_stalls': r'own stalls (\d+)', 'safe_writes': r'safe writes (\d+)',
     }
     out = {k: int(re.search(p, text).group(1)) for k, p in numbers.items()}
+    silences = re.search(r'board silences (\d+)', text)  # listed only when there were some
+    out['board_silences'] = int(silences.group(1)) if silences else 0
     silence = re.search(r'silence before each: min ([\d.]+) / max ([\d.]+) / last ([\d.]+) ms', text)
     out['silence_ms'] = dict(zip(('min', 'max', 'last'), map(float, silence.groups()))) if silence else None
     out['text'] = text
@@ -707,7 +709,10 @@ def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_
     assert summary['duplicates'] == 0 and summary['ahead'] == 0, summary
     silence = d['silence_ms']
     assert silence['min'] >= COMMAND_TIMEOUT * 1e3, d['text']  # never early
-    assert summary['safe_transitions'] == d['timeouts'], (d['text'], summary)
+    # Each trip is a change to the safe command at the board; so is a board silence while
+    # the board still listened (the board descheduled past command_timeout with every
+    # state answered), unlike the one at the end, after fake_daq stopped first.
+    assert d['timeouts'] <= summary['safe_transitions'] <= d['timeouts'] + d['board_silences'], (d['text'], summary)
     # The bound, from both ends: the driver's silence at its last trip, and how long the
     # board held the last 1 V command before the safe one came (the lower end of the
     # latter is blurred by the transport, the upper one is the bound).

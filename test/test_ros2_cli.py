@@ -55,6 +55,7 @@ from hosm_ros.core.nominal import fit_nominal_model  # noqa: E402
 from hosm_ros.core.plant import PlantParams  # noqa: E402
 from hosm_ros.paths import config_file  # noqa: E402
 from realtime_runs import REALTIME_MAX_ERROR, require_held_loop, same_metric  # noqa: E402
+from test_hardware_driver import driver_summary  # noqa: E402
 from test_packaging import colcon_build  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -503,9 +504,13 @@ class TestRealTimeGraph:
         assert "inactive [2]" in lifecycle("get", "/controller")
 
         # The simulator's watchdog put the valves in the safe state: its /diagnostics say so.
+        # (Its report, filtered: six nodes of this graph publish theirs there, and --once
+        # alone printed others' in every try of one full run's 60 s, the simulator's log
+        # showing its trip 6 ms after the deactivation.)
         def tripped():
             d = ros2(env, "topic", "echo", "--once", "--no-daemon", "/diagnostics",
-                     "diagnostic_msgs/msg/DiagnosticArray", "--field", "status", timeout=30)
+                     "diagnostic_msgs/msg/DiagnosticArray", "--filter",
+                     "any(s.name == 'plant_simulator: loop' for s in m.status)", "--timeout", "20", timeout=30)
             return d.stdout if "watchdog" in d.stdout and "safe state" in d.stdout else None
         until("the simulator's watchdog on /diagnostics", tripped)
 
@@ -672,3 +677,38 @@ def test_launch_realtime_runs_and_tracks(cli_env, tmp_path):
     assert span >= 0.9 * 3.0 / T, figures  # the run lasted its duration
     require_held_loop(figures, skipped=skipped, in_period=in_period, watchdog_trips=trips)
     assert not a["diverged"] and a["max_error_m"] < REALTIME_MAX_ERROR, figures
+
+
+def test_launch_hardware_path_with_a_board_watchdog(cli_env, tmp_path):
+    """``driver:=hardware daq:=fake board_watchdog:=0.05``: hardware_driver and fake_daq
+    instead of the simulator, the board with its own watchdog; the run tracks, and a
+    live driver, which writes the board every period, never trips that watchdog."""
+    cwd = tmp_path / "empty"
+    cwd.mkdir()
+    done, bags = _launch(cli_env, cwd, "driver:=hardware", "daq:=fake", "board_watchdog:=0.05", "duration:=3.0")
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out[-4000:]
+    assert len(bags) == 1, out[-4000:]
+    assert "board watchdog 0.05 s" in out and "[plant_simulator" not in out, out[-4000:]
+    board = re.search(r"fake_daq summary: (\d+) samples sent, (\d+) skipped.*board watchdog trips (\d+)", out)
+    assert board, out[-4000:]
+    a = _analyze(cli_env, bags[0])
+    loop = a["loop_health"]
+    in_period, trips = loop["driver_answered_in_period"], loop["driver_watchdog_trips"]
+    sent, skipped = int(board.group(1)), int(board.group(2))
+    figures = (f"hardware path through launch: {sent} samples sent, {skipped} skipped, driver in period "
+               f"{100 * in_period:.1f} %, {trips} watchdog trips, board watchdog trips {board.group(3)}, "
+               f"max |error| {a['max_error_m'] * 1e3:.3f} mm")
+    print(figures)
+    require_held_loop(figures, skipped=skipped / max(sent + skipped, 1), in_period=in_period, watchdog_trips=trips)
+    # A live driver writes the board every period: the board's own watchdog trips only in a
+    # stop of the driver's own (none on a quiet machine; the host's, on a loaded one).
+    assert int(board.group(3)) <= driver_summary(out)["own_stalls"], figures
+    assert not a["diverged"] and a["max_error_m"] < REALTIME_MAX_ERROR, figures
+
+
+def test_launch_refuses_a_board_watchdog_without_fake_daq(cli_env, tmp_path):
+    done, bags = _launch(cli_env, tmp_path, "board_watchdog:=0.05", "record:=false")
+    out = done.stdout + done.stderr
+    assert done.returncode != 0 and "board_watchdog:=0.05 is fake_daq's" in out, out[-4000:]
+    assert not bags

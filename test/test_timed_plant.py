@@ -217,3 +217,20 @@ def test_state_is_ready_at_the_sample_instant():
     # was integrated ahead of it).
     assert params.substeps == 5
     assert received == [5] + [2] * 49 + [1]
+
+
+def test_a_silence_with_no_state_to_answer_is_a_board_silence_not_a_trip():
+    """``expired(owed=False)``: the command in force answered the newest state and no newer
+    one went out (hardware_driver's board stopped sending): the safe state at the same
+    deadline, counted as a board silence; the same silence with a state owed is a trip."""
+    ms = 1_000_000
+    wd = CommandWatchdog(5 * ms, 2 * ms)
+    wd.command(0)
+    assert wd.expired(5 * ms, owed=False) is None  # not past the deadline yet
+    assert wd.expired(6 * ms, owed=False) == pytest.approx(6e-3)
+    assert wd.safe and not wd.tripped and (wd.trips, wd.board_silences) == (0, 1) and not wd.silences
+    assert wd.expired(7 * ms) is None  # safe already: nothing more to count
+    assert wd.command(10 * ms) is None and not wd.safe  # no trip to resume from
+    assert wd.expired(16 * ms) == pytest.approx(6e-3)  # owed (the default): a trip
+    assert wd.tripped and (wd.trips, wd.board_silences) == (1, 1) and list(wd.silences) == [pytest.approx(6e-3)]
+    assert wd.describe().endswith('; board silences 1'), wd.describe()

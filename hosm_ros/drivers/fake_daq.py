@@ -41,9 +41,10 @@ from a commanded state to the driver's safe command is timed from the last
 ordinary command's arrival: what the valves held when commands stopped.
 ``--realtime-priority N`` puts the loop on ``SCHED_FIFO`` (as the nodes'
 ``realtime_priority``). ``--watchdog S`` adds the board's own watchdog (0 V after
-S s without any
-command; off by default: the board holds the last counts, as the driver's
-contract assumes).
+S s without any command, counted ``watchdog_trips``; the next command applies
+again): what bounds a hold through a stop of the driver's whole process, which
+the driver cannot watch from inside (``docs/realtime.md``). Off by default: the
+board holds the last counts, as the driver's contract assumes.
 
 At exit (``--duration`` of plant time elapsed, SIGINT or SIGTERM) it prints a
 summary, with ``--json`` as one JSON object on stdout, and exits with status 0;
@@ -373,6 +374,7 @@ def _format(summary: dict) -> str:
             f"sample lateness {pct(summary['sample_lateness'])}; {summary['safe_transitions']} safe "
             f"transitions, after {', '.join(f'{s:.2f}' for s in safe) if safe else '-'} ms of silence (last "
             f"{len(safe)}; max {summary['safe_after_max_ms']:.2f} ms); "
+            f"board watchdog trips {summary['watchdog_trips']}; "
             f"invalid datagrams {summary.get('invalid_datagrams', 0)}")
 
 
@@ -400,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fake_daq: {problem}", file=sys.stderr, flush=True)
     print(f"fake_daq: plant {params.mass:g} kg, noise {args.noise}, seed {args.seed}, "
           f"T = {params.sampling_period:g} s; "
-          f"calibration {path}; commands on {ADDRESS}:{args.port}, samples to {ADDRESS}:{args.driver_port}",
+          + (f"board watchdog {args.watchdog:g} s; " if args.watchdog else "no board watchdog; ")
+          + f"calibration {path}; commands on {ADDRESS}:{args.port}, samples to {ADDRESS}:{args.driver_port}",
           file=sys.stderr, flush=True)
     try:
         stats = daq.run()

@@ -34,6 +34,11 @@ included: the states are not out until then), and:
   gets the safe command after ``timeout`` of the driver's *live* time, so within
   ``timeout`` + one period of its last command when states go out on time (the
   bound of ``docs/hardware-contract.md``); a stall holds the last command;
+* a silence of the driver side's board (``hardware_driver``: no new sample, so no
+  state for the controller to answer, when the command in force expires) is not the
+  controller's either: the safe command goes out all the same (nobody watches the
+  valves then), counted as a **board silence**, not a trip (:meth:`CommandWatchdog.expired`
+  with ``owed`` false); the end of every run whose board stops first is one;
 * a retraction (the safe command answering the sample in force a second time)
   received during a stall or within ``timeout`` after one is ``held``, not
   applied: it is the controller's own state watchdog answering the driver's
@@ -119,6 +124,7 @@ class CommandWatchdog:
         self.silence_min = self.silence_max = math.nan
         self.stalled_last = math.nan  # s of the last trip's silence that were the driver's own stalls
         self.stalls = 0  # the driver's own stalls, counted
+        self.board_silences = 0  # safe states entered with no state left to answer (expired(owed=False))
         self.stalled_s = 0.0  # s, their total
         # (start, end) ns of the last stalls, in order (older ones forgotten: a deadline
         # then comes earlier, never later)
@@ -175,16 +181,23 @@ class CommandWatchdog:
             t += end - start
         return t
 
-    def expired(self, now_ns: int) -> float | None:
+    def expired(self, now_ns: int, owed: bool = True) -> float | None:
         """Trip if the command in force is past its :meth:`deadline` at ``now_ns``:
         return the silence (s, wall time since the command) and enter the safe
-        state; else None."""
+        state; else None. ``owed``: whether the controller owed an answer then (a
+        state newer than the one the command in force answers had gone out); if not,
+        the silence is the board's: the safe state all the same, counted in
+        ``board_silences``, not a trip."""
         deadline = self.deadline()
         if deadline is None or now_ns <= deadline:
             return None
         silence = (now_ns - self.last_ns) * 1e-9
+        self.safe = True
+        if not owed:
+            self.board_silences += 1
+            return silence
         self.stalled_last = (deadline - self.last_ns - self.timeout_ns) * 1e-9
-        self.safe = self.tripped = True
+        self.tripped = True
         self.trips += 1
         self.silences.append(silence)
         self.silence_min = silence if not self.silence_min <= silence else self.silence_min
@@ -197,8 +210,9 @@ class CommandWatchdog:
 
     def describe(self) -> str:
         """``watchdog timeouts N (silence before each: min a / max b / last c ms); own stalls
-        M (s ms)``, for summaries."""
+        M (s ms)`` (``; board silences K`` if any), for summaries."""
         silences = (f"min {self.silence_min * 1e3:.2f} / max {self.silence_max * 1e3:.2f} / last "
                     f"{self.silence_last * 1e3:.2f} ms") if self.trips else "-"
         return (f"watchdog timeouts {self.trips} (silence before each: {silences}); own stalls {self.stalls} "
-                f"({self.stalled_s * 1e3:.1f} ms)")
+                f"({self.stalled_s * 1e3:.1f} ms)"
+                + (f"; board silences {self.board_silences}" if self.board_silences else ""))

@@ -50,7 +50,11 @@ Watchdog
     while the watchdog is armed the sample thread waits at most one period, and a
     check point of either thread more than ``STALL_PERIODS`` periods past the
     sample thread's planned return is a stall, through which the board holds the
-    last command; a retraction answering it is ``held``. While
+    last command; a retraction answering it is ``held``. A deadline
+    passed with every published state answered (the board stopped sending:
+    nothing for the controller to answer, as at the end of a run whose board
+    stops first) writes the safe command too, counted as a board silence, not a
+    trip. While
     safe, the safe command is written again with every board sample (a lost
     datagram is repaired, a board-side watchdog is fed), until a valid command
     answering a newer sample arrives. The safe command is also written when the
@@ -62,9 +66,9 @@ Diagnostics
     watchdog, the publishers on ``/actuator/command``. ERROR while the watchdog
     holds the safe state, with no board sample in the last second (configured),
     or with more than one publisher on ``/actuator/command``; WARN after a trip,
-    a rejected, early, late or missing command, an overrun, a board gap or an
-    out-of-range reading in the last second, or commands arriving while not
-    active; OK otherwise.
+    a board silence, a rejected, early, late or missing command, an overrun, a
+    board gap or an out-of-range reading in the last second, or commands
+    arriving while not active; OK otherwise.
 
 Parameters changed at run time (``set_parameters``): ``command_timeout`` (must
 stay above ``sampling_period``) and ``u_max``; the others are read-only.
@@ -89,7 +93,7 @@ Clock
 Stopping: SIGINT or SIGTERM; the safe command is written, the summary (samples,
 gaps, overruns, commands applied, late, missing, retracted, ignored, ahead,
 rejected, while inactive, watchdog events with the shortest, longest and last
-silence before one, latencies) is logged; exit status 0. Invalid parameters or
+silence before one, own stalls, board silences, latencies) is logged; exit status 0. Invalid parameters or
 calibration: exit status 2.
 """
 
@@ -410,15 +414,22 @@ class HardwareDriver(LifecycleNode):
             now = time.monotonic_ns()
             if self._due is not None:
                 wd.alive(now, self._due)
-            silence = wd.expired(now)
+            # The controller owes an answer only if a state newer than the one it answered went out.
+            owed = self._published > self._applied
+            silence = wd.expired(now, owed)
             if silence is not None:
                 self._write_safe(self._last_seq)
             wait = self._next_wait(now)
             self._due = now + round(wait * 1e9)  # back by then: the board's sample or the timeout
         if silence is not None:
             applied = self._applied
-            self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied answered sample "
-                                          f"{applied}): safe command written")
+            if owed:
+                self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied answered "
+                                              f"sample {applied}): safe command written")
+            else:
+                self._warn("board_silence", lambda: f"no sample from the board for {silence * 1e3:.2f} ms after "
+                                                    f"sample {applied}, answered: safe command written (board "
+                                                    f"silence, not a watchdog trip)")
         return wait
 
     def _next_wait(self, now_ns: int) -> float:
@@ -528,7 +539,7 @@ class HardwareDriver(LifecycleNode):
         overruns, board gaps or out-of-range readings in the last second, or commands
         arriving while not active; OK otherwise."""
         c, wd = self.counts, self.watchdog
-        totals = {**c, "watchdog_trips": wd.trips, "own_stalls": wd.stalls}
+        totals = {**c, "watchdog_trips": wd.trips, "own_stalls": wd.stalls, "board_silences": wd.board_silences}
         d = self._window.delta(totals)
         rx, self._window_rx = self._window_rx, []
         cmd, self._window_cmd = self._window_cmd, []
@@ -537,7 +548,7 @@ class HardwareDriver(LifecycleNode):
         values = {"lifecycle_state": lifecycle, "rate_hz": self._window.rate(d["samples"]),
                   **count_values(totals, d, ("samples", "applied", "late", "missing", "rejected", "ahead",
                                              "ignored", "retracted", "held", INACTIVE, "watchdog_trips",
-                                             "own_stalls", "overruns", "daq_gaps", "out_of_range")),
+                                             "own_stalls", "board_silences", "overruns", "daq_gaps", "out_of_range")),
                   **percentile_values("command_latency", cmd), **percentile_values("board_latency", rx),
                   "safe_now": self._output_safe, "watchdog_tripped": wd.tripped,
                   "command_timeout_ms": wd.timeout_ns * 1e-6, "last_trip_silence_ms": wd.silence_last * 1e3,
@@ -555,7 +566,8 @@ class HardwareDriver(LifecycleNode):
             ("watchdog_trips", "watchdog trips"), ("rejected", "rejected"), ("ahead", "ahead"), ("late", "late"),
             ("missing", "missing"), ("overruns", "overruns"), ("daq_gaps", "board gaps"),
             ("out_of_range", "out-of-range readings"), (INACTIVE, "commands while not active"),
-            ("own_stalls", "stalls of its own"), ("held", "retractions held")) if d[name]]
+            ("own_stalls", "stalls of its own"), ("held", "retractions held"),
+            ("board_silences", "board silences")) if d[name]]
         if warn:
             return Report(WARN, f"{lifecycle}; last second: {', '.join(warn)}", values)
         return Report(OK, lifecycle, values)
