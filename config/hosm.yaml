@@ -105,6 +105,9 @@ bag_recorder:
              /diagnostics, /clock]  # recorded as soon as each has a publisher
     settings: "{}"              # JSON object of the run's settings, stored in the bag
     queue_depth: 1000           # messages, keep-last depth of each subscription (1 .. 100000)
+    realtime_priority: 0        # off sim time: SCHED_FIFO priority of all its threads (1 .. 98); 0 = normal scheduling
+    cpu_affinity: ""            # off sim time: CPUs its threads may run on ('1', '0,2', '0-3'); "" = any
+    lock_memory: false          # off sim time: mlockall its memory
 
 hardware_driver:              # instead of plant_simulator, on a bench (docs/hardware-contract.md)
   ros__parameters:

@@ -39,8 +39,8 @@ reference:
     cpu_affinity: ""
     lock_memory: true
 
-# bag_recorder declares no real-time parameters: hosm-bringup and the launch file start
-# it with this priority (as chrt -f would), read from here; not passed to it as a file.
 bag_recorder:
   ros__parameters:
     realtime_priority: 20
+    cpu_affinity: ""
+    lock_memory: false          # its buffers are not on the loop's path; a long recording's pages need not be pinned

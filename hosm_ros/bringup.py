@@ -30,10 +30,8 @@ What it does
 
     Real time: every node also gets ``--params-file`` of the real-time overlay
     (``--realtime``, default ``config/realtime.yaml``, the file the launch file
-    reads too): priorities, CPU affinity, memory locking. ``bag_recorder``
-    declares none of these, so it is started at its section's priority (as
-    ``chrt -f`` would: the policy is set on the child as it starts, every
-    thread it creates inherits it); ``fake_daq`` at ``hardware_driver``'s.
+    reads too): priorities, CPU affinity, memory locking; ``fake_daq``, not a
+    node, ``hardware_driver``'s priority (``--realtime-priority``).
     Lock-step: every node is started that way at the loop's priority (the
     loop's speed is then the messages', not the scheduler's).
 
@@ -84,8 +82,8 @@ NODES = ("bag_recorder", "controller", "reference", "plant_simulator")  # start 
 HARDWARE_NODES = ("bag_recorder", "controller", "reference", "hardware_driver", "fake_daq")  # --driver hardware
 DRIVERS = {"simulator": "plant_simulator", "hardware": "hardware_driver"}
 # Nodes that declare the real-time parameters (spinning.REALTIME_SPECS) and get the overlay as
-# a parameter file; the others are started at their section's priority (see realtime_settings).
-REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference")
+# a parameter file (every node of the graph).
+REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference", "bag_recorder")
 LOOP_NODES = ("plant_simulator", "hardware_driver", "controller")  # --rt-priority sets theirs
 GRAPH_TIMEOUT = 60.0  # s, default: controller, reference and recorder up, with endpoints
 GRAPH_POLL = 0.1  # s
@@ -215,8 +213,7 @@ def realtime_settings(path: Path, loop_priority: int | None = None) -> dict[str,
     """``{node: {name: value}}`` of the real-time overlay at ``path`` (``config/realtime.yaml``'s
     format), the loop's nodes at ``loop_priority`` instead if given. The nodes check their
     own values at start; checked here: that the overlay is a parameter file of the graph's
-    nodes, the recorder's priority (no node checks it), and that the reference and the
-    recorder run below the loop.
+    nodes, and that the reference and the recorder run below the loop.
 
     Raises
     ------
@@ -225,25 +222,21 @@ def realtime_settings(path: Path, loop_priority: int | None = None) -> dict[str,
     data = _load_params(path, "--realtime")
     out = {}
     for node, entry in data.items():
-        if node not in REALTIME_NODES + ("bag_recorder",) or not isinstance(entry, dict) \
+        if node not in REALTIME_NODES or not isinstance(entry, dict) \
                 or not isinstance(entry.get("ros__parameters"), dict):
             raise ParameterError("--realtime", f"{str(path)!r}: {node!r} is not a section 'NODE: ros__parameters:' "
-                                               f"of {', '.join(REALTIME_NODES + ('bag_recorder',))}")
+                                               f"of {', '.join(REALTIME_NODES)}")
         out[node] = dict(entry["ros__parameters"])
     if loop_priority is not None:
         for node in LOOP_NODES:
             out.setdefault(node, {})["realtime_priority"] = loop_priority
-    recorder = out.get("bag_recorder", {})
-    if set(recorder) - {"realtime_priority"}:
-        raise ParameterError("--realtime", f"{str(path)!r}: bag_recorder takes realtime_priority only (its "
-                                           f"start-up priority), not {sorted(set(recorder) - {'realtime_priority'})}")
-    priority = recorder.get("realtime_priority", 0)
-    if type(priority) is not int or not 0 <= priority <= 98:
-        raise ParameterError("--realtime", f"{str(path)!r}: bag_recorder realtime_priority must be an integer in "
-                                           f"[0, 98], got {priority!r}")
-    loop = min((out.get(n, {}).get("realtime_priority", 0) for n in LOOP_NODES), default=0)
+    def priority(node):  # a value that is no integer is the node's to refuse at start (exit 2)
+        value = out.get(node, {}).get("realtime_priority", 0)
+        return value if type(value) is int else 0
+
+    loop = min((priority(n) for n in LOOP_NODES), default=0)
     for node in ("reference", "bag_recorder"):
-        below = out.get(node, {}).get("realtime_priority", 0)
+        below = priority(node)
         if loop and below >= loop:
             raise ParameterError("--rt-priority" if loop_priority is not None else "--realtime",
                                  f"the loop's SCHED_FIFO priority {loop} must exceed {node}'s {below} "
@@ -435,8 +428,6 @@ class Bringup:
                 files.append(config_file(self.args.realtime))
                 if self.args.rt_priority is not None and name in LOOP_NODES:
                     overrides = {**overrides, "realtime_priority": self.args.rt_priority}
-            elif name == "bag_recorder":
-                priority = self.realtime.get(name, {}).get("realtime_priority", 0)
             elif name == "fake_daq":  # the board stands for hardware: the loop's priority
                 overrides = {**overrides, "realtime_priority":
                              self.realtime.get("hardware_driver", {}).get("realtime_priority", 0)}

@@ -15,11 +15,9 @@ and with ``daq:=fake`` also ``fake_daq`` as the board (``daq:=none``, the defaul
 real board on the parameter file's ``daq_address``/``daq_port``). In real time
 (``timing:=realtime``, the default) the real-time overlay (``realtime:=``, default
 the package's ``config/realtime.yaml``, which ``hosm-bringup`` reads too) is passed
-after ``params`` to the nodes that declare its settings, and the recorder, which
-does not, is started under ``chrt -f`` at its section's priority (where this user
-may set it); ``fake_daq`` gets ``hardware_driver``'s priority. In lock-step every
-node is started under ``chrt -f`` at the loop's priority (the loop then goes as fast
-as its messages, not as the scheduler lets it). Differences from
+after ``params`` to every node; ``fake_daq`` gets ``hardware_driver``'s priority.
+In lock-step every node is started under ``chrt -f`` at the loop's priority (the
+loop then goes as fast as its messages, not as the scheduler lets it). Differences from
 ``hosm-bringup``: no check that the graph is connected before the simulator starts
 (its own wait covers its subscribers; ``fake_daq`` starts with the rest and waits
 for the driver's first command), and the launch ends when the simulator or
@@ -40,7 +38,7 @@ from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
-REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference")  # declare its settings
+REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference", "bag_recorder")
 
 
 def _may_set_fifo(priority: int) -> bool:
@@ -66,31 +64,29 @@ def _graph(context):
     with open(value["realtime"]) as f:
         realtime = {node: entry["ros__parameters"] for node, entry in (yaml.safe_load(f) or {}).items()}
     files = {name: [params] + ([] if lockstep else [value["realtime"]]) for name in REALTIME_NODES}
-    files["bag_recorder"] = [params]
 
-    def chrt(name):
-        """Real time: the recorder at its priority (no real-time parameters of its own);
-        lock-step: every node at the loop's (it never sleeps: a node below it would starve)."""
-        if not (lockstep or name == "bag_recorder"):
-            return None
-        priority = realtime.get("plant_simulator" if lockstep else name, {}).get("realtime_priority", 0)
-        return f"chrt -f {priority}" if priority and _may_set_fifo(priority) else None
+    # Lock-step: every node at the loop's priority (it never sleeps: a node below it would
+    # starve); real time: none (each node applies its section of the overlay itself).
+    loop_priority = realtime.get("plant_simulator", {}).get("realtime_priority", 0) if lockstep else 0
+    prefix = f"chrt -f {loop_priority}" if loop_priority and _may_set_fifo(loop_priority) else None
 
     sim_time = {"use_sim_time": lockstep}
+    def node(name, **options):
+        """Node ``name`` of hosm_ros, its process labelled after it in the output (not
+        after ``chrt``, the first word of its command line in lock-step)."""
+        return Node(package="hosm_ros", executable=name, name=name, exec_name=name, output="screen", **options)
+
     actions = []
     if record:
-        actions.append(Node(package="hosm_ros", executable="bag_recorder", name="bag_recorder", output="screen",
-                            prefix=chrt("bag_recorder"),
+        actions.append(node("bag_recorder", prefix=prefix,
                             parameters=files["bag_recorder"] + [{"path": value["bag"], **sim_time}]))
     actions += [
-        Node(package="hosm_ros", executable="controller", name="controller", output="screen",
-             prefix=chrt("controller"), parameters=files["controller"] + [{"mode": value["mode"], **sim_time}]),
-        Node(package="hosm_ros", executable="reference", name="reference", output="screen", prefix=chrt("reference"),
+        node("controller", prefix=prefix, parameters=files["controller"] + [{"mode": value["mode"], **sim_time}]),
+        node("reference", prefix=prefix,
              parameters=files["reference"] + [{**sim_time, "wait_for_subscribers": 2 if record else 1}]),
     ]
     if hardware:
-        actions.append(Node(package="hosm_ros", executable="hardware_driver", name="hardware_driver",
-                            output="screen", parameters=files["hardware_driver"]))
+        actions.append(node("hardware_driver", parameters=files["hardware_driver"]))
         if value["daq"] == "none":
             return actions
         with open(params) as f:
@@ -104,11 +100,10 @@ def _graph(context):
                                + (["--plant", value["plant"]] if value["plant"] else []),
                                name="fake_daq", output="screen")
     else:
-        clock = Node(package="hosm_ros", executable="plant_simulator", name="plant_simulator", output="screen",
-                     prefix=chrt("plant_simulator"), parameters=files["plant_simulator"] + [{
-                         "timing": value["timing"], "duration": float(value["duration"]), "graph_timeout": 60.0,
-                         "settle_time": 0.5, "wait_for_subscribers": 3 if record else 2,
-                         **({"plant": value["plant"]} if value["plant"] else {})}])
+        clock = node("plant_simulator", prefix=prefix, parameters=files["plant_simulator"] + [{
+            "timing": value["timing"], "duration": float(value["duration"]), "graph_timeout": 60.0,
+            "settle_time": 0.5, "wait_for_subscribers": 3 if record else 2,
+            **({"plant": value["plant"]} if value["plant"] else {})}])
     return actions + [clock, RegisterEventHandler(OnProcessExit(
         target_action=clock, on_exit=[EmitEvent(event=Shutdown(reason="run done"))]))]
 

@@ -210,6 +210,23 @@ def test_bringup_refuses_a_driver_or_priority_it_cannot_run(args, option, tmp_pa
     assert "[controller]" not in proc.stderr  # no node was started
 
 
+
+@pytest.mark.parametrize("overlay, message", [
+    ({"fake_daq": {"ros__parameters": {"realtime_priority": 40}}}, r"'fake_daq' is not a section"),
+    ({"bag_recorder": {"ros__parameters": {"realtime_priority": 45}}},
+     r"the loop's SCHED_FIFO priority 40 must exceed bag_recorder's 45"),
+])
+def test_bringup_refuses_an_overlay_that_is_not_one(overlay, message, tmp_path, ros_env):
+    """``--realtime FILE``: a section of no node of the graph, or a recorder (now a node with
+    the real-time parameters like the others) that could preempt the loop."""
+    base = yaml.safe_load(config_file("realtime.yaml").read_text())
+    path = tmp_path / "overlay.yaml"
+    path.write_text(yaml.safe_dump({**base, **overlay}))
+    proc = subprocess.run([str(BIN / "hosm-bringup"), "--no-bag", "--realtime", str(path)], env=ros_env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "error: --realtime: " in proc.stderr and re.search(message, proc.stderr), proc.stderr
+
 # -- bring-up on failure and on Ctrl-C ----------------------------------------------------
 def test_bringup_exits_with_the_failing_nodes_status(tmp_path, ros_env):
     """A node that stops at start (a bad parameter) stops the bring-up with its status,

@@ -76,6 +76,7 @@ def test_graph_runs_and_tracks_beside_busy_processes(tmp_path, ros_env):
     text = proc.stderr + (log.read_text() if log.exists() else "")
     assert proc.returncode == 0, text
     assert "real time: SCHED_FIFO priority 40" in text, text  # the overlay reached the loop's nodes
+    assert "[bag_recorder]: real time: SCHED_FIFO priority 20" in text, text  # and the recorder, below them
     s = bag_reader.signals_from_bag(bag, hold_commands=True)
     total = round(DURATION / T) + 1
     assert np.all(np.isfinite(s["u_p"])) and np.all(np.abs(s["u_p"]) <= 10.0)

@@ -666,6 +666,11 @@ def test_launch_realtime_runs_and_tracks(cli_env, tmp_path):
     done, bags = _launch(cli_env, cwd, "timing:=realtime", "duration:=3.0")
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     assert len(bags) == 1, done.stdout[-4000:]
+    # The overlay reached every node, the recorder included (applied, or said why not).
+    out = done.stdout + done.stderr
+    for node, priority in (("controller", 40), ("reference", 30), ("bag_recorder", 20)):
+        assert re.search(rf"\[{node}\]: (real time: SCHED_FIFO priority {priority}|cannot set SCHED_FIFO)", out), \
+            (node, out[-4000:])
     a = _analyze(cli_env, bags[0])
     loop = a["loop_health"]
     in_period, trips = loop["driver_answered_in_period"], loop["driver_watchdog_trips"]

@@ -68,6 +68,15 @@ What it counts
     ``hosm_ros_recording``. Samples published before the subscription matched are
     not counted: the first sample received is stored as ``first_sample``.
 
+Real time
+    Off sim time, the real-time settings (``realtime_priority``, ``cpu_affinity``,
+    ``lock_memory``: :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`) apply to all its
+    threads, the middleware's included, once the node exists, as in the loop's
+    nodes; ``config/realtime.yaml`` puts it at 20, below the loop and the
+    reference, above normal work (``docs/realtime.md``). On sim time nothing is
+    applied (``hosm-bringup`` and the launch file start every node of a lock-step
+    run at the loop's priority).
+
 Diagnostics
     ``/diagnostics`` once a second (:mod:`hosm_ros.diagnostics`), status
     ``bag_recorder: recording``: the message rate, the samples missed and lost
@@ -134,7 +143,7 @@ from hosm_ros.bag.reader import CLOCK_TOPIC
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import ERROR, OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import init_rclpy, note_signals
+from hosm_ros.nodes.spinning import REALTIME_SPECS, apply_realtime, init_rclpy, note_signals
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_recorder"
@@ -172,6 +181,7 @@ SPECS = [
               "'hosm_ros' (values turned into strings)", read_only=True),
     ParamSpec("queue_depth", int, 1000, "messages", "history depth (keep last) of every "
               "subscription", min=1, max=100_000, read_only=True),
+    *REALTIME_SPECS,  # off sim time
 ]
 
 
@@ -410,7 +420,7 @@ class BagRecorder(Node):
 
     def __init__(self):
         super().__init__(NODE_NAME)
-        v = declare(self, SPECS)
+        self.values = v = declare(self, SPECS)
         self._storage = v["storage"]
         path = _check_path(v["path"], self._storage)
         _check_split(self._storage, v["max_bag_size"], v["max_bag_duration"])
@@ -731,6 +741,8 @@ def main(args=None):
     status = 0
     try:
         node = BagRecorder()
+        if not node.get_parameter("use_sim_time").value:
+            apply_realtime(node, node.values)
         executor = SingleThreadedExecutor()  # EventsExecutor refuses (data, info) callbacks
         executor.add_node(node)
         spin_batched(executor, node, _received)
