@@ -161,7 +161,8 @@ class LoopHealth:
     # /diagnostics report in the bag: the arrival its valves saw, not the recorder's
     # (None without such a report). Answered in period = (applied - late) / published;
     # hardware_driver's: / (applied + missing), the samples from its first applied command
-    # on (it publishes from configure on, before any controller answers).
+    # to its last (it publishes from configure on, before any controller answers, and
+    # counts a sample missing when a later command is applied).
     driver_answered_in_period: float | None
     driver_late: int | None
     driver_watchdog_trips: int | None
@@ -464,8 +465,8 @@ def _cpu_percent(reports: list[tuple[int, Any]], raw: dict[str, _Raw]) -> dict[s
 # Keys of the driver side's /diagnostics totals (hosm_ros.diagnostics.count_values): the
 # simulator counts "published" samples (from sample 0, which waits for the controller);
 # hardware_driver counts board "samples" from configure on, answered or not, and
-# "missing" ones from its first applied command on, so that its answered share is of
-# applied + missing.
+# "missing" ones between applied commands, so that its answered share is of applied +
+# missing (the samples after its last applied command are in neither).
 _DRIVER_SENT = ("published_total", "samples_total")
 
 

@@ -58,6 +58,7 @@ import argparse
 import datetime as _dt
 import importlib
 import json
+import math
 import os
 import re
 import signal
@@ -309,7 +310,7 @@ class Bringup:
                                              "keeps the wall clock")
         if args.daq is not None and not self.hardware:
             raise ParameterError("--daq", "a board is for --driver hardware")
-        if not args.board_watchdog >= 0:
+        if not (math.isfinite(args.board_watchdog) and args.board_watchdog >= 0):
             raise ParameterError("--board-watchdog", f"must be >= 0 s, got {args.board_watchdog}")
         if args.board_watchdog and args.daq is None:
             raise ParameterError("--board-watchdog", "is fake_daq's (--driver hardware --daq fake); a real board's "

@@ -25,6 +25,7 @@ for the driver's first command), and the launch ends when the simulator or
 """
 
 import datetime
+import math
 import os
 import resource
 import sys
@@ -56,7 +57,13 @@ def _graph(context):
     hardware = value["driver"] == "hardware"
     if hardware and lockstep:
         raise ValueError("driver:=hardware runs in real time only (timing:=realtime)")
-    if float(value["board_watchdog"]) and not (hardware and value["daq"] == "fake"):
+    try:
+        board_watchdog = float(value["board_watchdog"])
+    except ValueError:
+        board_watchdog = math.nan
+    if not (math.isfinite(board_watchdog) and board_watchdog >= 0):
+        raise ValueError(f"board_watchdog:={value['board_watchdog']}: s, a finite number >= 0 (0: none)")
+    if board_watchdog and not (hardware and value["daq"] == "fake"):
         raise ValueError(f"board_watchdog:={value['board_watchdog']} is fake_daq's (driver:=hardware daq:=fake); "
                          "a real board's watchdog is set on the board")
     record = value["record"] == "true"

@@ -340,6 +340,7 @@ def test_sigkill_leaves_the_closed_chunks_readable(node, tmp_path):
     # Unwritable even for root (these machines run as root: a chmod would not stop it).
     (['-p', 'path:=/sys/x.mcap'], 'path', 'Permission denied'),
     (['-p', "settings:='[1, 2]'"], 'settings', ''),
+    (['-p', "cpu_affinity:='99999'"], 'cpu_affinity', 'this process'),  # checked before the bag is created
 ])
 def test_bad_parameter_exits_2_naming_it(tmp_path, args, name, why):
     (tmp_path / 'afile').write_text('')

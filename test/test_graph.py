@@ -200,6 +200,7 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     (("--daq", "fake"), "--daq"),
     (("--driver", "hardware", "--board-watchdog", "0.05"), "--board-watchdog"),  # a real board's is its own
     (("--driver", "hardware", "--daq", "fake", "--board-watchdog", "-1"), "--board-watchdog"),
+    (("--driver", "hardware", "--daq", "fake", "--board-watchdog", "inf"), "--board-watchdog"),
     (("--rt-priority", "25"), "--rt-priority"),  # not above the reference's 30 (config/realtime.yaml)
 ])
 def test_bringup_refuses_a_driver_or_priority_it_cannot_run(args, option, tmp_path, ros_env):

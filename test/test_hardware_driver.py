@@ -725,6 +725,45 @@ def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_
     assert 0 < summary['safe_after_ms'][-1] <= SAFE_BOUND * 1e3, summary
 
 
+BOARD_STOPPED = 0.030  # s of SIGSTOP of fake_daq: six times command_timeout
+
+
+def test_a_silent_board_is_no_trip_and_its_next_state_is_owed_an_answer(node_executor, tmp_path):
+    """Stop the board (SIGSTOP fake_daq) while the stand-in controller answers everything:
+    a board silence, the safe command written, no trip. Stop it again, the stand-in falling
+    silent during the stop (a controller dead while the board was): once the board sends
+    again, its state is owed an answer and the watchdog trips (docs/hardware-contract.md)."""
+    answering, answered = [True], []
+
+    def on_state(state, pub):
+        if answering[0]:
+            _command(pub, state, 1.0, -1.0)
+            answered.append(state.sample)
+
+    with stand_in_loop(node_executor, tmp_path, on_state, lambda: len(answered) >= 500) as run:
+        os.kill(run.daq.proc.pid, signal.SIGSTOP)
+        run.spin(BOARD_STOPPED)
+        os.kill(run.daq.proc.pid, signal.SIGCONT)
+        run.spin(1.2)  # past the driver's one-a-second throttle of each warning
+        os.kill(run.daq.proc.pid, signal.SIGSTOP)
+        run.spin(0.005)  # the states in flight answered
+        answering[0] = False
+        run.spin(BOARD_STOPPED - 0.005)
+        os.kill(run.daq.proc.pid, signal.SIGCONT)
+        run.spin(0.3)
+    driver, daq = run.driver, run.daq
+    assert run.codes == {'fake_daq': 0, 'hardware_driver': 0}, driver.log + daq.log
+    d = driver_summary(driver.log)
+    print(f'\ndriver {d["text"]}')
+    assert d['board_silences'] >= 2, d['text']  # both stops (the board, not the controller)
+    lines = driver.log.splitlines()
+    silences = [i for i, line in enumerate(lines) if 'board silence, not a watchdog trip' in line]
+    rearmed = [i for i, line in enumerate(lines) if "since the board's first state after its silence" in line]
+    assert len(silences) >= 2 and d['timeouts'] >= 1, driver.log
+    # The second stop's silence, then the trip of the re-armed watchdog: no command after it.
+    assert rearmed and rearmed[-1] > silences[-1], driver.log
+
+
 BOARD_WATCHDOG = 0.050  # s, fake_daq --watchdog: the longest the board holds a command unwatched
 DRIVER_STOPPED = 0.150  # s between SIGSTOP and SIGCONT of the driver: three times the board's watchdog
 

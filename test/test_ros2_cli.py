@@ -713,7 +713,7 @@ def test_launch_hardware_path_with_a_board_watchdog(cli_env, tmp_path):
 
 
 def test_launch_refuses_a_board_watchdog_without_fake_daq(cli_env, tmp_path):
-    done, bags = _launch(cli_env, tmp_path, "board_watchdog:=0.05", "record:=false")
+    done, _ = _launch(cli_env, tmp_path, "board_watchdog:=0.05", "record:=false")
     out = done.stdout + done.stderr
     assert done.returncode != 0 and "board_watchdog:=0.05 is fake_daq's" in out, out[-4000:]
-    assert not bags
+    assert "process started" not in out, out[-4000:]  # refused before any node started

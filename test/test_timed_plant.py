@@ -234,3 +234,35 @@ def test_a_silence_with_no_state_to_answer_is_a_board_silence_not_a_trip():
     assert wd.expired(16 * ms) == pytest.approx(6e-3)  # owed (the default): a trip
     assert wd.tripped and (wd.trips, wd.board_silences) == (1, 1) and list(wd.silences) == [pytest.approx(6e-3)]
     assert wd.describe().endswith('; board silences 1'), wd.describe()
+
+
+def test_after_a_board_silence_the_next_state_is_owed_an_answer():
+    """The board sends again after its silence (``resume``): the watchdog runs from that
+    state, the output still safe, so a controller that died meanwhile trips it after
+    ``timeout``; one that answers ends the safe state as any command does."""
+    ms = 1_000_000
+    wd = CommandWatchdog(5 * ms, 2 * ms)
+    wd.command(0)
+    assert wd.expired(6 * ms, owed=False) is not None and wd.board_silences == 1
+    assert wd.deadline() is None  # nothing to time while the board is silent
+    wd.resume(50 * ms)  # the board's next state went out
+    assert wd.safe and wd.deadline() == 55 * ms
+    wd.resume(51 * ms)  # further states: the deadline stays that of the first
+    assert wd.deadline() == 55 * ms and wd.expired(55 * ms) is None
+    assert wd.expired(56 * ms) == pytest.approx(6e-3)  # 6 ms of the controller's silence since that state
+    assert wd.tripped and wd.trips == 1 and wd.deadline() is None
+    wd.resume(60 * ms)  # after a trip: nothing to re-arm
+    assert wd.deadline() is None
+    # An answer after the board's silence ends it; a resume then changes nothing.
+    wd = CommandWatchdog(5 * ms, 2 * ms)
+    wd.command(0)
+    wd.expired(6 * ms, owed=False)
+    wd.resume(50 * ms)
+    assert wd.command(51 * ms) is None and not wd.safe and wd.deadline() == 56 * ms
+    wd.resume(52 * ms)
+    assert wd.deadline() == 56 * ms
+    # hold() (deactivated) forgets the board's silence: no re-arm from a state then.
+    wd.expired(57 * ms, owed=False)
+    wd.hold()
+    wd.resume(60 * ms)
+    assert wd.deadline() is None

@@ -38,7 +38,10 @@ included: the states are not out until then), and:
   state for the controller to answer, when the command in force expires) is not the
   controller's either: the safe command goes out all the same (nobody watches the
   valves then), counted as a **board silence**, not a trip (:meth:`CommandWatchdog.expired`
-  with ``owed`` false); the end of every run whose board stops first is one;
+  with ``owed`` false); the end of every run whose board stops first is one. When the
+  board sends again (:meth:`CommandWatchdog.resume`) the controller owes an answer to
+  that state: the watchdog runs again from then, and trips after ``timeout`` without one
+  (a controller that died during the board's silence is still found out);
 * a retraction (the safe command answering the sample in force a second time)
   received during a stall or within ``timeout`` after one is ``held``, not
   applied: it is the controller's own state watchdog answering the driver's
@@ -125,6 +128,8 @@ class CommandWatchdog:
         self.stalled_last = math.nan  # s of the last trip's silence that were the driver's own stalls
         self.stalls = 0  # the driver's own stalls, counted
         self.board_silences = 0  # safe states entered with no state left to answer (expired(owed=False))
+        self._board_silent = False  # in such a safe state, the board not heard from since
+        self.rearmed = False  # safe after a board silence, but timing the controller again since resume()
         self.stalled_s = 0.0  # s, their total
         # (start, end) ns of the last stalls, in order (older ones forgotten: a deadline
         # then comes earlier, never later)
@@ -157,19 +162,30 @@ class CommandWatchdog:
         watchdog had tripped, else None."""
         resumed = (now_ns - self.last_ns) * 1e-9 if self.tripped else None
         self.last_ns, self.safe, self.tripped = now_ns, False, False
+        self._board_silent = self.rearmed = False
         return resumed
 
     def hold(self) -> None:
         """The safe command is in force by decision (inactive, exiting), not a trip; the
         stalls before it no longer matter (the loop may have been stopped meanwhile)."""
         self.last_ns, self.safe, self.tripped = None, True, False
+        self._board_silent = self.rearmed = False
         self._recent.clear()
+
+    def resume(self, now_ns: int) -> None:
+        """A state went out at ``now_ns``; after a board silence, the controller owes its
+        answer from then: the watchdog runs again from ``now_ns`` (the output stays the
+        safe command until a command is applied, or the trip after ``timeout_ns``)."""
+        if self._board_silent:
+            self._board_silent, self.rearmed = False, True
+            self.last_ns = now_ns
 
     def deadline(self) -> int | None:
         """ns at which the command in force expires (None: safe already): ``timeout_ns``
-        of live time after it came, the stalls recorded since pushing it later."""
+        of live time after it came (or after :meth:`resume`), the stalls recorded since
+        pushing it later."""
         last = self.last_ns  # once: hold() from another thread may clear it meanwhile
-        if self.safe or last is None:
+        if (self.safe and not self.rearmed) or last is None:
             return None
         t = last + self.timeout_ns
         for start, end in self._recent:  # in order
@@ -183,18 +199,20 @@ class CommandWatchdog:
 
     def expired(self, now_ns: int, owed: bool = True) -> float | None:
         """Trip if the command in force is past its :meth:`deadline` at ``now_ns``:
-        return the silence (s, wall time since the command) and enter the safe
-        state; else None. ``owed``: whether the controller owed an answer then (a
-        state newer than the one the command in force answers had gone out); if not,
-        the silence is the board's: the safe state all the same, counted in
-        ``board_silences``, not a trip."""
+        return the silence (s, wall time since the command, or since :meth:`resume`)
+        and enter the safe state; else None. ``owed``: whether the controller owed an
+        answer then (a state newer than the one the command in force answers had gone
+        out); if not, the silence is the board's: the safe state all the same, counted
+        in ``board_silences``, not a trip."""
         deadline = self.deadline()
         if deadline is None or now_ns <= deadline:
             return None
         silence = (now_ns - self.last_ns) * 1e-9
         self.safe = True
+        self.rearmed = False
         if not owed:
             self.board_silences += 1
+            self._board_silent = True
             return silence
         self.stalled_last = (deadline - self.last_ns - self.timeout_ns) * 1e-9
         self.tripped = True

@@ -54,7 +54,8 @@ Watchdog
     passed with every published state answered (the board stopped sending:
     nothing for the controller to answer, as at the end of a run whose board
     stops first) writes the safe command too, counted as a board silence, not a
-    trip. While
+    trip; the first sample after it re-arms the watchdog from its
+    publication (a controller that died meanwhile still trips it). While
     safe, the safe command is written again with every board sample (a lost
     datagram is repaired, a board-side watchdog is fed), until a valid command
     answering a newer sample arrives. The safe command is also written when the
@@ -415,21 +416,26 @@ class HardwareDriver(LifecycleNode):
             if self._due is not None:
                 wd.alive(now, self._due)
             # The controller owes an answer only if a state newer than the one it answered went out.
-            owed = self._published > self._applied
+            applied = self._applied
+            owed = self._published > applied
+            rearmed = wd.rearmed
             silence = wd.expired(now, owed)
             if silence is not None:
                 self._write_safe(self._last_seq)
             wait = self._next_wait(now)
             self._due = now + round(wait * 1e9)  # back by then: the board's sample or the timeout
         if silence is not None:
-            applied = self._applied
-            if owed:
+            if owed and rearmed:
+                self._warn("timeout_after_silence", lambda: f"no command for {silence * 1e3:.2f} ms since the "
+                                                            f"board's first state after its silence (last applied "
+                                                            f"answered sample {applied}): safe command written")
+            elif owed:
                 self._warn("timeout", lambda: f"no command for {silence * 1e3:.2f} ms (last applied answered "
                                               f"sample {applied}): safe command written")
             else:
-                self._warn("board_silence", lambda: f"no sample from the board for {silence * 1e3:.2f} ms after "
-                                                    f"sample {applied}, answered: safe command written (board "
-                                                    f"silence, not a watchdog trip)")
+                self._warn("board_silence", lambda: f"no new sample from the board {silence * 1e3:.2f} ms after "
+                                                    f"the command answering sample {applied}, the newest: safe "
+                                                    f"command written (board silence, not a watchdog trip)")
         return wait
 
     def _next_wait(self, now_ns: int) -> float:
@@ -471,6 +477,8 @@ class HardwareDriver(LifecycleNode):
                             with self._lock:
                                 if self.watchdog.safe:
                                     self._write_safe(raw.seq)
+                                    # after a board silence: this state is owed an answer
+                                    self.watchdog.resume(time.monotonic_ns())
                     raw = newer
         except Exception as exc:  # noqa: BLE001 - a dead sample thread must not go unnoticed
             if not self._stop.is_set() and rclpy.ok(context=self.context):
@@ -535,9 +543,9 @@ class HardwareDriver(LifecycleNode):
     def _report(self) -> Report:
         """/diagnostics: ERROR while the watchdog holds the safe state, with no board
         sample in the last second (configured) or with more than one publisher on
-        /actuator/command; WARN on a trip, rejected, early, late or missing commands,
-        overruns, board gaps or out-of-range readings in the last second, or commands
-        arriving while not active; OK otherwise."""
+        /actuator/command; WARN on a trip, a board silence, rejected, early, late or
+        missing commands, overruns, board gaps or out-of-range readings in the last
+        second, or commands arriving while not active; OK otherwise."""
         c, wd = self.counts, self.watchdog
         totals = {**c, "watchdog_trips": wd.trips, "own_stalls": wd.stalls, "board_silences": wd.board_silences}
         d = self._window.delta(totals)
