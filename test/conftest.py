@@ -68,20 +68,14 @@ def node(request):
 
 
 @pytest.fixture(scope='module')
-def node_executor(request):
-    """As :func:`node`, with a single-threaded executor for the test to spin: ``(node, executor)``."""
-    import rclpy
+def node_executor(node):
+    """:func:`node` with a single-threaded executor for the test to spin: ``(node, executor)``."""
     from rclpy.executors import SingleThreadedExecutor
 
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node(request.module.__name__.rpartition('.')[2], context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(n)
-    yield n, executor
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    yield node, executor
     executor.shutdown()
-    n.destroy_node()
-    rclpy.shutdown(context=context)
 
 
 # The executables that join the domain (setup.py's nodes and the commands that start them).

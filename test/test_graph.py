@@ -187,8 +187,9 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     # run on a starved host answered 28 % in period, and its recorder, at SCHED_FIFO 20
     # under the loop's 40, kept 1040 of 2896 states.
     require_held_loop(figures, skipped=skipped, in_period=in_period, watchdog_trips=trips)
-    # A live driver writes the board every period: the board's own watchdog trips only in a
-    # stop of the driver's own (none on a quiet machine; the host's, on a loaded one).
+    # A live driver's writes to the board are at most command_timeout plus a period apart:
+    # the board's own watchdog trips only in a stop of the driver's own (none on a quiet
+    # machine; the host's, on a loaded one).
     assert int(board.group(2)) <= driver["own_stalls"], text
     assert total > 0.5 * REALTIME_DURATION / T, text  # the recorder kept most of the states
     assert answered >= REALTIME_ANSWERED, text
@@ -211,7 +212,6 @@ def test_bringup_refuses_a_driver_or_priority_it_cannot_run(args, option, tmp_pa
     assert "[controller]" not in proc.stderr  # no node was started
 
 
-
 @pytest.mark.parametrize("overlay, message", [
     ({"fake_daq": {"ros__parameters": {"realtime_priority": 40}}}, r"'fake_daq' is not a section"),
     ({"bag_recorder": {"ros__parameters": {"realtime_priority": 45}}},
@@ -227,6 +227,7 @@ def test_bringup_refuses_an_overlay_that_is_not_one(overlay, message, tmp_path, 
                           stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert "error: --realtime: " in proc.stderr and re.search(message, proc.stderr), proc.stderr
+
 
 # -- bring-up on failure and on Ctrl-C ----------------------------------------------------
 def test_bringup_exits_with_the_failing_nodes_status(tmp_path, ros_env):

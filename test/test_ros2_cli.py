@@ -687,7 +687,8 @@ def test_launch_realtime_runs_and_tracks(cli_env, tmp_path):
 def test_launch_hardware_path_with_a_board_watchdog(cli_env, tmp_path):
     """``driver:=hardware daq:=fake board_watchdog:=0.05``: hardware_driver and fake_daq
     instead of the simulator, the board with its own watchdog; the run tracks, and a
-    live driver, which writes the board every period, never trips that watchdog."""
+    live driver, whose writes are at most command_timeout plus a period apart, never
+    trips that watchdog."""
     cwd = tmp_path / "empty"
     cwd.mkdir()
     done, bags = _launch(cli_env, cwd, "driver:=hardware", "daq:=fake", "board_watchdog:=0.05", "duration:=3.0")
@@ -706,8 +707,9 @@ def test_launch_hardware_path_with_a_board_watchdog(cli_env, tmp_path):
                f"max |error| {a['max_error_m'] * 1e3:.3f} mm")
     print(figures)
     require_held_loop(figures, skipped=skipped / max(sent + skipped, 1), in_period=in_period, watchdog_trips=trips)
-    # A live driver writes the board every period: the board's own watchdog trips only in a
-    # stop of the driver's own (none on a quiet machine; the host's, on a loaded one).
+    # A live driver's writes to the board are at most command_timeout plus a period apart:
+    # the board's own watchdog trips only in a stop of the driver's own (none on a quiet
+    # machine; the host's, on a loaded one).
     assert int(board.group(3)) <= driver_summary(out)["own_stalls"], figures
     assert not a["diverged"] and a["max_error_m"] < REALTIME_MAX_ERROR, figures
 

@@ -742,7 +742,7 @@ def main(args=None):
     status = 0
     try:
         node = BagRecorder()
-        if not node.get_parameter("use_sim_time").value:
+        if not node._sim_time:
             apply_realtime(node, node.values)
         executor = SingleThreadedExecutor()  # EventsExecutor refuses (data, info) callbacks
         executor.add_node(node)

@@ -94,8 +94,8 @@ Clock
 Stopping: SIGINT or SIGTERM; the safe command is written, the summary (samples,
 gaps, overruns, commands applied, late, missing, retracted, ignored, ahead,
 rejected, while inactive, watchdog events with the shortest, longest and last
-silence before one, own stalls, board silences, latencies) is logged; exit status 0. Invalid parameters or
-calibration: exit status 2.
+silence before one, own stalls, board silences, latencies) is logged; exit
+status 0. Invalid parameters or calibration: exit status 2.
 """
 
 from __future__ import annotations
