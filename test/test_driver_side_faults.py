@@ -309,6 +309,9 @@ STOP_WITHIN = 1.0
 # effects (the retraction, catching up) come within command_timeout of the continue; a
 # controller the machine holds up later is not the stop's
 WINDOW = 50
+# samples by which a command the controller sent may precede the first period it is in
+# force: answered in period it applies within the next one; a late one later
+CONTROLLER_SAFE_LAG = 5
 
 
 def test_stopped_simulator_holds_the_last_command(tmp_path):
@@ -371,16 +374,50 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     gap = int(near[np.argmax(np.diff(samples)[near])])
     before, after = int(samples[gap]), int(samples[gap + 1])
     assert (after - before) * T >= STOPPED * 0.9, (before, after)
-    # No 0 V reached the plant from before the stop until well after it: the last command
-    # was held through the stop, the retraction too, and the controller's answers resumed.
+    # No 0 V reached the plant from before the stop until well after it that the stop
+    # caused: the last command was held through the stop, the retraction too, and the
+    # controller's answers resumed.
     window = [(k, u) for k, u in applied if before - WINDOW <= k <= after + WINDOW]
-    safe = [k for k, u in window if u == (0.0, 0.0)]
-    assert window and not safe, f'0 V reached the plant at samples {safe[:10]} (stop after {before})'
-    # The controller faulted (no state) and came back: law output for the samples after.
+    assert window, (before, after)
     status = data['/controller/status']
-    assert any(st.fault != 0 for st in status if before <= st.sample <= after + 5)
+    unexplained = _unexplained_safe_runs(window, status)
+    # A loaded machine may hold the controller up past command_timeout after the stop
+    # (the CI run on record: a 5.01 ms silence 48 samples after the continue): a trip of
+    # its own, its silence shorter than the stop (asserted above). Each such trip may
+    # explain one run of 0 V, and none begins before the first state after the stop.
+    assert len(unexplained) <= s['timeouts'] and all(k0 > after for k0, _ in unexplained), \
+        f'0 V reached the plant at samples {unexplained} (stop after {before}, states again from {after}; ' \
+        f'{s["timeouts"]} trips)'
+    # The controller faulted (no state) and came back: law output for the samples after.
+    # Its retraction may answer the sample before `before`: the stop can catch the
+    # simulator in the middle of publishing `before` (state, then truth), which the
+    # controller then gets only after the continue, its watchdog having answered the one
+    # before (seen: statuses 2612 law, 2612 no_state, 2613 law, 2634 law).
+    assert any(st.fault != 0 for st in status if before - 1 <= st.sample <= after + 5), \
+        [(st.sample, st.fault) for st in status if before - 3 <= st.sample <= after + 5]
     law = [st.sample for st in status if st.sample > after and st.fault == 0]
     assert law and law[0] < after + 50, (after, law[:5])
+
+
+def _unexplained_safe_runs(applied, status):
+    """The runs of 0 V in ``applied`` ((sample, (u_p, u_n)) in sample order), as
+    (first, last) samples, that no safe command of the controller's own explains: one
+    for a fault of the state or the reference (a loaded machine can hold the reference
+    up), answering a sample from ``CONTROLLER_SAFE_LAG`` before the run to its end. The
+    retraction of a controller without states (``FAULT_NO_STATE``) explains nothing: the
+    simulator holds it."""
+    from hosm_ros_msgs.msg import ControllerStatus
+    own = sorted(st.sample for st in status
+                 if st.fault not in (ControllerStatus.FAULT_NONE, ControllerStatus.FAULT_NO_STATE))
+    runs = []
+    for k, u in applied:
+        if u != (0.0, 0.0):
+            continue
+        if runs and runs[-1][1] == k - 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    return [(k0, k1) for k0, k1 in runs if not any(k0 - CONTROLLER_SAFE_LAG <= k <= k1 for k in own)]
 
 
 # --- (b) bad commands --------------------------------------------------------------------------
