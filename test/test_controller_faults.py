@@ -16,7 +16,8 @@ records ``/actuator/command``, ``/controller/status`` and ``/diagnostics``:
   ``~/change_state``; after deactivate, one safe command and then nothing;
 * ``set_parameters`` at run time: refused out of range or read-only (reason, old
   value kept), accepted in range (the output is the law's with the new gain);
-* a foreign publisher on ``/actuator/command`` named on ``/diagnostics``.
+* a foreign publisher on ``/actuator/command`` named on ``/diagnostics``;
+* a controller started into a running stream: its first answer is the law's.
 
 In-process: the recovery restarts the algorithm without any memory of the samples
 before the fault (compared with a fresh core fed the same samples).
@@ -445,6 +446,28 @@ def test_state_watchdog_trips_and_recovers(harness, start):
                     f"checked ({delay * 1e3:.1f} ms)")
     assert delay < STATE_TIMEOUT + TRIP_SLACK
     assert silence < STATE_TIMEOUT + TRIP_SLACK  # the controller's own view: the wake-up alone
+
+
+def test_a_controller_started_into_a_running_stream_takes_the_references_first(harness, start):
+    """States and references flow before the controller starts, as a hardware driver's do:
+    its subscriptions then queue a backlog of references (the reference's transient-local
+    history and all that came during configure and activation) beside the newest state.
+    The references are taken first: the first state is answered by the law, not with the
+    safe command for want of a reference (which, taken after it, they were, and they held
+    the loop 5-8 ms, a trip of the driver's watchdog on the launch's hardware path)."""
+    stream = Stream(harness)
+    try:
+        stream.resume()
+        time.sleep(0.3)  # more than the reference's history depth of samples
+        ctl = start()
+        _wait(lambda: len(harness.snapshot(harness.statuses)) >= 200, START_TIMEOUT, "200 statuses")
+    finally:
+        stream.close()
+    statuses = [s for _, s in harness.snapshot(harness.statuses)]
+    first = statuses[0]
+    assert first.fault == ControllerStatus.FAULT_NONE, (first.sample, FAULT[first.fault], ctl.log)
+    assert not [s.sample for s in statuses if s.fault == ControllerStatus.FAULT_NO_REFERENCE], ctl.log
+    _within_limits(harness.snapshot(harness.commands))
 
 
 # -- lifecycle -------------------------------------------------------------------------------

@@ -564,6 +564,13 @@ class Controller(LifecycleNode):
         if not self.lockstep:
             apply_realtime(self, self.values)
         freeze_startup_objects()
+        # The references queued since the subscription was made (configure, the gain table,
+        # apply_realtime's mlockall: up to the reference's transient-local history of
+        # qos.REFERENCE depth), before any state. Taken after the first state instead, they
+        # answered it without a reference and held the loop 5-8 ms, while states flowed: on
+        # the hardware path, where the driver publishes before the controller is up, the
+        # driver's watchdog tripped in 12 of 20 launches (2026-12-24, e225a79).
+        self._hot.take([self.reference_sub])
         while True:
             self._hot.spin_once(self._wait_ns())
             self._watchdog()

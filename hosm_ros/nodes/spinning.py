@@ -170,15 +170,17 @@ class HotSubscriptions:
         ws.wait(0)
         return bool(ws.get_ready_entities("service"))
 
-    def take(self) -> int:
-        """Run the callbacks of the messages already queued, without waiting; return how many.
+    def take(self, subscriptions=None) -> int:
+        """Run the callbacks of the messages already queued, without waiting, on
+        ``subscriptions`` (a subset of :attr:`subscriptions`; default all); return how many.
 
         An ``rcl_wait`` costs about 60 us of CPU here even with a zero timeout (the Fast DDS
         RMW attaches and detaches a condition per entity on every call); an empty take 2-4 us.
         """
-        return self._take(None)
+        return self._take(None if subscriptions is None else {sub.handle.pointer for sub in subscriptions})
 
     def _take(self, ready) -> int:
+        """Take from the subscriptions whose handle pointers are in ``ready`` (None: all)."""
         count = 0
         for sub, with_info in zip(self._subs, self._with_info):
             handle = sub.handle
