@@ -465,23 +465,31 @@ class Bringup:
             elif _ECHO.search(line):
                 self._say(f"[{child.name}] {line}")
 
-    def _start(self, child: Child, log) -> None:
-        child.proc = subprocess.Popen(
-            child.argv, env=self.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
-        threading.Thread(target=self._pump, args=(child, log), daemon=True).start()
-        if child.priority:
-            # At once, while the child is still starting Python (it creates its first thread,
-            # the middleware's, at rclpy.init, ~0.4 s later): every thread it creates inherits
-            # the policy (and it survives the wheels' re-exec, as any execve).
-            try:
-                os.sched_setscheduler(child.proc.pid, os.SCHED_FIFO, os.sched_param(child.priority))
-            except (OSError, AttributeError) as exc:
-                self._say(f"hosm-bringup: {child.name}: cannot set SCHED_FIFO priority {child.priority} ({exc}); "
-                          f"running with normal scheduling")
-        with self._log_lock:
-            log.write(f"[bringup] started {child.name} (pid {child.proc.pid}"
-                      + (f", SCHED_FIFO {child.priority}" if child.priority else "") + f"): {' '.join(child.argv)}\n")
+    def _start(self, children: list[Child], log) -> None:
+        """Start ``children``, all of them first, then each at its priority.
+
+        The priority at once, while the child is still starting Python (it creates its
+        first thread, the middleware's, at rclpy.init, ~0.4 s later): every thread it
+        creates inherits the policy (and it survives the wheels' re-exec, as any execve).
+        But only once all are started: a child at SCHED_FIFO keeps this process, at normal
+        priority, off its core while it imports, so that on 2 cores starting one after the
+        other made two children's imports hold back the third's start (0.7-0.8 s each)."""
+        for child in children:
+            child.proc = subprocess.Popen(
+                child.argv, env=self.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
+            threading.Thread(target=self._pump, args=(child, log), daemon=True).start()
+        for child in children:
+            if child.priority:
+                try:
+                    os.sched_setscheduler(child.proc.pid, os.SCHED_FIFO, os.sched_param(child.priority))
+                except (OSError, AttributeError) as exc:
+                    self._say(f"hosm-bringup: {child.name}: cannot set SCHED_FIFO priority {child.priority} "
+                              f"({exc}); running with normal scheduling")
+            with self._log_lock:
+                log.write(f"[bringup] started {child.name} (pid {child.proc.pid}"
+                          + (f", SCHED_FIFO {child.priority}" if child.priority else "")
+                          + f"): {' '.join(child.argv)}\n")
 
     def _failed(self) -> list[Child]:
         return [c for c in self.children.values()
@@ -603,9 +611,7 @@ class Bringup:
         # The child whose end is the run's: the simulator, or fake_daq; a real board: none
         # (bring-up waits --duration itself).
         clock = self.children.get("plant_simulator") or self.children.get("fake_daq")
-        for name, child in self.children.items():
-            if child is not clock:
-                self._start(child, log)
+        self._start([child for child in self.children.values() if child is not clock], log)
         try:
             self._wait_for_graph()
         except HosmError as exc:
@@ -615,7 +621,7 @@ class Bringup:
             return self._report(1)
         start = time.monotonic()
         if clock is not None:
-            self._start(clock, log)
+            self._start([clock], log)
         last_line = 0.0
         period = PROGRESS_PERIOD if sys.stderr.isatty() else NON_TTY_PROGRESS
         while clock.returncode is None if clock is not None else time.monotonic() - start < self.duration:
