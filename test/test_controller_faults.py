@@ -17,7 +17,8 @@ records ``/actuator/command``, ``/controller/status`` and ``/diagnostics``:
 * ``set_parameters`` at run time: refused out of range or read-only (reason, old
   value kept), accepted in range (the output is the law's with the new gain);
 * a foreign publisher on ``/actuator/command`` named on ``/diagnostics``;
-* a controller started into a running stream: its first answer is the law's.
+* a controller started into a running stream, and one stopped for longer than the
+  reference's look-ahead: every answer is the law's (the queued references taken first).
 
 In-process: the recovery restarts the algorithm without any memory of the samples
 before the fault (compared with a fresh core fed the same samples).
@@ -448,25 +449,35 @@ def test_state_watchdog_trips_and_recovers(harness, start):
     assert silence < STATE_TIMEOUT + TRIP_SLACK  # the controller's own view: the wake-up alone
 
 
-def test_a_controller_started_into_a_running_stream_takes_the_references_first(harness, start):
-    """States and references flow before the controller starts, as a hardware driver's do:
-    its subscriptions then queue a backlog of references (the reference's transient-local
-    history and all that came during configure and activation) beside the newest state.
-    The references are taken first: the first state is answered by the law, not with the
-    safe command for want of a reference (which, taken after it, they were, and they held
-    the loop 5-8 ms, a trip of the driver's watchdog on the launch's hardware path)."""
+def test_a_controller_behind_its_stream_takes_the_references_first(harness, start):
+    """A backlog of references beside the newest state, twice. (1) States and references
+    flow before the controller starts, as a hardware driver's do: its subscriptions
+    queue the reference's transient-local history and all that came during configure
+    and activation. (2) The controller SIGSTOPped for longer than the look-ahead: the
+    newest state's reference is queued behind it. The loop serves the state first, and
+    must take the queued references before it answers: every answer is the law's, none
+    the safe command for want of a reference. (Before, (1) answered the first state so
+    and held the loop 5-8 ms taking the backlog after it: a trip of the driver's
+    watchdog on the launch's hardware path.)"""
     stream = Stream(harness)
     try:
         stream.resume()
         time.sleep(0.3)  # more than the reference's history depth of samples
         ctl = start()
         _wait(lambda: len(harness.snapshot(harness.statuses)) >= 200, START_TIMEOUT, "200 statuses")
+        first = harness.snapshot(harness.statuses)[0][1]
+        os.kill(ctl.proc.pid, signal.SIGSTOP)
+        time.sleep(2 * LOOKAHEAD * T)
+        os.kill(ctl.proc.pid, signal.SIGCONT)
+        stopped = len(harness.snapshot(harness.statuses))
+        _wait(lambda: len(harness.snapshot(harness.statuses)) >= stopped + 200, ANSWER_TIMEOUT,
+              "200 statuses after the stop")
     finally:
         stream.close()
-    statuses = [s for _, s in harness.snapshot(harness.statuses)]
-    first = statuses[0]
     assert first.fault == ControllerStatus.FAULT_NONE, (first.sample, FAULT[first.fault], ctl.log)
+    statuses = [s for _, s in harness.snapshot(harness.statuses)]
     assert not [s.sample for s in statuses if s.fault == ControllerStatus.FAULT_NO_REFERENCE], ctl.log
+    assert "no reference for this instant" not in ctl.log, ctl.log
     _within_limits(harness.snapshot(harness.commands))
 
 

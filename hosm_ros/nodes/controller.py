@@ -22,7 +22,13 @@ Lifecycle (managed node, the ros2_control model)
 Reference matching
     ``hosm_ros_msgs/Reference`` samples arrive ahead of time on ``/reference``; the
     controller keeps the recent ones keyed by stamp (ns) and answers state k with
-    the sample whose stamp equals the state's, else the nearest within T/2.
+    the sample whose stamp equals the state's, else the nearest within T/2. When a
+    state and references are ready together the state is served first (its reference
+    came a look-ahead earlier); if it finds none, the references already queued are
+    taken and it is matched again, so that a backlog (a controller started into a
+    running stream, a stall of its own longer than the look-ahead) costs one answer's
+    delay, not a safe command. The loop also takes the backlog queued before it
+    started (up to the ``qos.REFERENCE`` depth, 200) before its first state.
     With none: in lock-step (``use_sim_time``) the answer is deferred until that
     reference arrives, which keeps the run deterministic (the simulator waits), unless
     later references have come (then none will: a reference on another sampling
@@ -466,6 +472,11 @@ class Controller(LifecycleNode):
         """The law's command for ``state``, or the safe one with the fault that prevents it."""
         stamp_ns = _ns(state.header.stamp)
         ref = self._match(stamp_ns)
+        if ref is None and not self.lockstep and self._hot is not None and self._hot.take([self.reference_sub]):
+            # A backlog the state was served before. (Real time only: there _answer runs in
+            # the state's callback alone; in lock-step also in the reference's, which
+            # defers states until their reference is in.)
+            ref = self._match(stamp_ns)
         out = None
         fault = ControllerStatus.FAULT_NONE
         problem = self.bounds.problem(state)
@@ -557,8 +568,9 @@ class Controller(LifecycleNode):
         deadline; the rest (diagnostics, parameter and lifecycle services, and on sim
         time the TimeSource's ``/clock``, which the law does not read: its clock is the
         states' stamps) by ``executor``."""
-        # The state first: a state and a burst of references ready together, the state is
-        # answered first (its reference came a look-ahead earlier; lock-step defers if not).
+        # In the loop the state first: a state and a burst of references ready together, the
+        # state is answered first (its reference came a look-ahead earlier; if not, _answer
+        # takes the queued ones; lock-step defers until it arrives).
         hot = [self.state_sub, self.reference_sub]
         self._hot = HotSubscriptions(self, hot, executor)
         if not self.lockstep:
@@ -566,10 +578,12 @@ class Controller(LifecycleNode):
         freeze_startup_objects()
         # The references queued since the subscription was made (configure, the gain table,
         # apply_realtime's mlockall: up to the reference's transient-local history of
-        # qos.REFERENCE depth), before any state. Taken after the first state instead, they
-        # answered it without a reference and held the loop 5-8 ms, while states flowed: on
-        # the hardware path, where the driver publishes before the controller is up, the
-        # driver's watchdog tripped in 12 of 20 launches (2026-12-24, e225a79).
+        # qos.REFERENCE depth), before any state. When the first state was served first, it
+        # was answered without a reference, and taking them then held the loop 5-8 ms while
+        # states flowed: on the hardware path, where the driver publishes before the
+        # controller is up, the driver's watchdog tripped in 12 of 20 launches (2026-12-24,
+        # e225a79). Taken now, they cost nothing the driver sees: its watchdog runs from
+        # the first command.
         self._hot.take([self.reference_sub])
         while True:
             self._hot.spin_once(self._wait_ns())
