@@ -305,21 +305,25 @@ AFTER_CONTINUE = 1.5  # s of run after SIGCONT
 # s after the progress line that sets the stop off within which the stop falls: the
 # line's period (0.2 s), the test's polling (0.05 s) and a loaded machine's delays
 STOP_WITHIN = 1.0
-# samples either side of the stop in which no 0 V may reach the plant: the stop's own
-# effects (the retraction, catching up) come within command_timeout of the continue; a
-# controller the machine holds up later is not the stop's
+# samples either side of the stop in which no 0 V the stop caused may reach the plant:
+# its own effects (the retraction, catching up) come within command_timeout of the
+# continue; a controller the machine holds up later is not the stop's
 WINDOW = 50
-# samples by which a command the controller sent may precede the first period it is in
-# force: answered in period it applies within the next one; a late one later
+# samples by which the state a command of the controller answers may precede the first
+# truth sample that shows it: a command answering k shows first in truth k + 1 (the input
+# of period k's last substep), k + 2 or later if it arrived in that substep or late (more
+# than ~5 ms late, the watchdog trips first)
 CONTROLLER_SAFE_LAG = 5
 
 
 def test_stopped_simulator_holds_the_last_command(tmp_path):
     """SIGSTOP the simulator for 20 ms, then SIGCONT: its own stall, not the controller's
-    silence. No 0 V reaches the plant (the last command is held, and so is the
-    retraction the controller's state watchdog sends meanwhile), no watchdog trip, and
-    the controller answers again (law output, no fault) once states come back."""
+    silence. No 0 V the stop caused reaches the plant (the last command is held, and so
+    is the retraction the controller's state watchdog sends meanwhile), no watchdog trip
+    the stop caused, and the controller answers again (law output, no fault) once states
+    come back."""
     from hosm_ros.bag.reader import read_bag
+    from hosm_ros_msgs.msg import ControllerStatus
     env = dict(os.environ)
     bag = tmp_path / 'stop.mcap'
     procs = []
@@ -380,12 +384,14 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     window = [(k, u) for k, u in applied if before - WINDOW <= k <= after + WINDOW]
     assert window, (before, after)
     status = data['/controller/status']
-    unexplained = _unexplained_safe_runs(window, status)
-    # A loaded machine may hold the controller up past command_timeout after the stop
+    unexplained = _unexplained_safe_runs(window, status, after)
+    # A loaded machine may hold the controller up past command_timeout away from the stop
     # (the CI run on record: a 5.01 ms silence 48 samples after the continue): a trip of
     # its own, its silence shorter than the stop (asserted above). Each such trip may
-    # explain one run of 0 V, and none begins before the first state after the stop.
-    assert len(unexplained) <= s['timeouts'] and all(k0 > after for k0, _ in unexplained), \
+    # explain one run of 0 V. The stop's own effects (a trip or an applied retraction
+    # through it) would reach the first states after it, which no trip of a live
+    # controller can: its silence runs from the first of them.
+    assert len(unexplained) <= s['timeouts'] and all(k0 not in (after, after + 1) for k0, _ in unexplained), \
         f'0 V reached the plant at samples {unexplained} (stop after {before}, states again from {after}; ' \
         f'{s["timeouts"]} trips)'
     # The controller faulted (no state) and came back: law output for the samples after.
@@ -393,31 +399,35 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     # simulator in the middle of publishing `before` (state, then truth), which the
     # controller then gets only after the continue, its watchdog having answered the one
     # before (seen: statuses 2612 law, 2612 no_state, 2613 law, 2634 law).
-    assert any(st.fault != 0 for st in status if before - 1 <= st.sample <= after + 5), \
+    assert any(st.fault == ControllerStatus.FAULT_NO_STATE for st in status if before - 1 <= st.sample <= after + 5), \
         [(st.sample, st.fault) for st in status if before - 3 <= st.sample <= after + 5]
     law = [st.sample for st in status if st.sample > after and st.fault == 0]
     assert law and law[0] < after + 50, (after, law[:5])
 
 
-def _unexplained_safe_runs(applied, status):
-    """The runs of 0 V in ``applied`` ((sample, (u_p, u_n)) in sample order), as
-    (first, last) samples, that no safe command of the controller's own explains: one
-    for a fault of the state or the reference (a loaded machine can hold the reference
-    up), answering a sample from ``CONTROLLER_SAFE_LAG`` before the run to its end. The
-    retraction of a controller without states (``FAULT_NO_STATE``) explains nothing: the
-    simulator holds it."""
+def _unexplained_safe_runs(applied, status, after):
+    """The runs of 0 V in ``applied`` ((sample, (u_p, u_n)) in sample order; a run goes
+    on across samples the recorder lost), as (first, last) samples, that no safe command
+    of the controller's own explains: one answering a sample from ``CONTROLLER_SAFE_LAG``
+    before the run's first to the one before it (a command answering k shows first in
+    truth k + 1). Its faults of the state or the reference explain a run (a loaded
+    machine can hold the reference up), and so does a retraction of a controller without
+    states (``FAULT_NO_STATE``) answering a sample from ``after`` on (a controller held
+    up after the stop: the simulator applies it). Not the stop's own retraction,
+    answering a sample before ``after``: the simulator holds that one."""
     from hosm_ros_msgs.msg import ControllerStatus
-    own = sorted(st.sample for st in status
-                 if st.fault not in (ControllerStatus.FAULT_NONE, ControllerStatus.FAULT_NO_STATE))
-    runs = []
+    own = {st.sample for st in status if st.fault != ControllerStatus.FAULT_NONE
+           and (st.fault != ControllerStatus.FAULT_NO_STATE or st.sample >= after)}
+    runs, zero = [], False
     for k, u in applied:
         if u != (0.0, 0.0):
-            continue
-        if runs and runs[-1][1] == k - 1:
+            zero = False
+        elif zero:
             runs[-1][1] = k
         else:
             runs.append([k, k])
-    return [(k0, k1) for k0, k1 in runs if not any(k0 - CONTROLLER_SAFE_LAG <= k <= k1 for k in own)]
+            zero = True
+    return [(k0, k1) for k0, k1 in runs if not any(k0 - CONTROLLER_SAFE_LAG <= k < k0 for k in own)]
 
 
 # --- (b) bad commands --------------------------------------------------------------------------
