@@ -89,7 +89,6 @@ LOOP_NODES = ("plant_simulator", "hardware_driver", "controller")  # --rt-priori
 GRAPH_TIMEOUT = 60.0  # s, default: controller, reference and recorder up, with endpoints
 GRAPH_POLL = 0.1  # s
 SIM_GRAPH_TIMEOUT = 60.0  # s, the simulator's own wait for its subscribers
-SETTLE_TIME = 0.5  # s, the simulator's wait once connected (recorder's later subscriptions)
 PROGRESS_PERIOD = 0.5  # s, the simulator's progress log and the progress line
 REALTIME_FILE = "realtime.yaml"  # the real-time overlay, in hosm_ros' config/ (the launch file's too)
 DRAIN_TIME = 0.25  # s, once the other nodes have exited (their last messages sent), before the recorder is stopped
@@ -107,7 +106,7 @@ class Child:
 
     name: str
     argv: list[str]
-    priority: int = 0  # SCHED_FIFO priority set in the child before it starts (0: none)
+    priority: int = 0  # SCHED_FIFO priority, set from here once it and its siblings are started (0: none)
     proc: subprocess.Popen | None = None
     signalled: bool = False  # we sent SIGINT: a non-zero exit then is ours
     lines: list[str] = field(default_factory=list)  # last lines, for error reports
@@ -351,7 +350,7 @@ class Bringup:
         state_subscribers = 2 + (not a.no_bag)
         sim = {"timing": a.timing, "duration": self.duration,
                "wait_for_subscribers": state_subscribers, "graph_timeout": SIM_GRAPH_TIMEOUT,
-               "settle_time": SETTLE_TIME, "progress_period": PROGRESS_PERIOD}
+               "progress_period": PROGRESS_PERIOD}
         if a.seed is not None:
             sim["seed"] = a.seed
         if a.mass is not None:
@@ -479,13 +478,17 @@ class Bringup:
                 child.argv, env=self.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
             threading.Thread(target=self._pump, args=(child, log), daemon=True).start()
-        for child in children:
+        refused = {}
+        for child in children:  # one tight loop: the first child raised competes with this one
             if child.priority:
                 try:
                     os.sched_setscheduler(child.proc.pid, os.SCHED_FIFO, os.sched_param(child.priority))
                 except (OSError, AttributeError) as exc:
-                    self._say(f"hosm-bringup: {child.name}: cannot set SCHED_FIFO priority {child.priority} "
-                              f"({exc}); running with normal scheduling")
+                    refused[child.name] = exc
+        for child in children:
+            if child.name in refused:
+                self._say(f"hosm-bringup: {child.name}: cannot set SCHED_FIFO priority {child.priority} "
+                          f"({refused[child.name]}); running with normal scheduling")
             with self._log_lock:
                 log.write(f"[bringup] started {child.name} (pid {child.proc.pid}"
                           + (f", SCHED_FIFO {child.priority}" if child.priority else "")

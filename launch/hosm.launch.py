@@ -109,7 +109,7 @@ def _graph(context):
     else:
         clock = node("plant_simulator", prefix=prefix, parameters=files["plant_simulator"] + [{
             "timing": value["timing"], "duration": float(value["duration"]), "graph_timeout": 60.0,
-            "settle_time": 0.5, "wait_for_subscribers": 3 if record else 2,
+            "wait_for_subscribers": 3 if record else 2,
             **({"plant": value["plant"]} if value["plant"] else {})}])
     return actions + [clock, RegisterEventHandler(OnProcessExit(
         target_action=clock, on_exit=[EmitEvent(event=Shutdown(reason="run done"))]))]
