@@ -21,7 +21,7 @@ What it does
     with ``--driver hardware``); once a graph query shows their endpoints (the
     controller subscribed to ``/actuator/state`` and ``/reference``, the
     recorder to the topics that have publishers), the simulator, which itself
-    waits for its subscribers (controller and recorder) and a command publisher
+    waits for its subscribers (controller, reference and recorder) and a command publisher
     before sample 0; or, on the hardware path, ``fake_daq`` (``--daq fake``),
     the board whose samples pace the driver, or nothing (a real board, on the
     parameter file's ``daq_address``/``daq_port``: already sending). In
@@ -491,7 +491,7 @@ class Bringup:
                           f"({refused[child.name]}); running with normal scheduling")
             with self._log_lock:
                 log.write(f"[bringup] started {child.name} (pid {child.proc.pid}"
-                          + (f", SCHED_FIFO {child.priority}" if child.priority else "")
+                          + (f", SCHED_FIFO {child.priority}" if child.priority and child.name not in refused else "")
                           + f"): {' '.join(child.argv)}\n")
 
     def _failed(self) -> list[Child]:

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 RECORDER = Path(sys.prefix) / 'bin' / 'bag_recorder'
-MATCH_TIMEOUT = 30.0  # s: recorder start (~1-2 s) and its 0.5 s graph poll on a busy 2-core machine
+MATCH_TIMEOUT = 30.0  # s: recorder start (~1-2 s) and its graph poll on a busy 2-core machine
 STOP_TIMEOUT = 20.0  # s, SIGINT/SIGTERM to exit
 TYPES = {
     '/actuator/state': 'hosm_ros_msgs/msg/ActuatorState',

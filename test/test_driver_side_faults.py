@@ -314,6 +314,9 @@ WINDOW = 50
 # of period k's last substep), k + 2 or later if it arrived in that substep or late (more
 # than ~5 ms late, the watchdog trips first)
 CONTROLLER_SAFE_LAG = 5
+# the same for the controller's retraction when its states stop: it goes out
+# state_timeout (5 ms) after the last state it answers arrived
+RETRACTION_LAG = CONTROLLER_SAFE_LAG + 6
 
 
 def test_stopped_simulator_holds_the_last_command(tmp_path):
@@ -389,9 +392,10 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     # (the CI run on record: a 5.01 ms silence 48 samples after the continue): a trip of
     # its own, its silence shorter than the stop (asserted above). Each such trip may
     # explain one run of 0 V. The stop's own effects (a trip or an applied retraction
-    # through it) would reach the first states after it, which no trip of a live
-    # controller can: its silence runs from the first of them.
-    assert len(unexplained) <= s['timeouts'] and all(k0 not in (after, after + 1) for k0, _ in unexplained), \
+    # through it) would reach the first few states after it, which no trip of a live
+    # controller can: its silence runs from the first of them (its 0 V shows 8 or more
+    # samples later).
+    assert len(unexplained) <= s['timeouts'] and not any(after <= k0 < after + 5 for k0, _ in unexplained), \
         f'0 V reached the plant at samples {unexplained} (stop after {before}, states again from {after}; ' \
         f'{s["timeouts"]} trips)'
     # The controller faulted (no state) and came back: law output for the samples after.
@@ -409,14 +413,15 @@ def _unexplained_safe_runs(applied, status, after):
     """The runs of 0 V in ``applied`` ((sample, (u_p, u_n)) in sample order; a run goes
     on across samples the recorder lost), as (first, last) samples, that no safe command
     of the controller's own explains: one answering a sample from ``CONTROLLER_SAFE_LAG``
-    before the run's first to the one before it (a command answering k shows first in
-    truth k + 1). Its faults of the state or the reference explain a run (a loaded
+    (``RETRACTION_LAG`` for a retraction) before the run's first to the one before it (a
+    command answering k shows first in truth k + 1). Its faults of the state or the reference explain a run (a loaded
     machine can hold the reference up), and so does a retraction of a controller without
     states (``FAULT_NO_STATE``) answering a sample from ``after`` on (a controller held
     up after the stop: the simulator applies it). Not the stop's own retraction,
     answering a sample before ``after``: the simulator holds that one."""
     from hosm_ros_msgs.msg import ControllerStatus
-    own = {st.sample for st in status if st.fault != ControllerStatus.FAULT_NONE
+    own = {st.sample: RETRACTION_LAG if st.fault == ControllerStatus.FAULT_NO_STATE else CONTROLLER_SAFE_LAG
+           for st in status if st.fault != ControllerStatus.FAULT_NONE
            and (st.fault != ControllerStatus.FAULT_NO_STATE or st.sample >= after)}
     runs, zero = [], False
     for k, u in applied:
@@ -427,7 +432,7 @@ def _unexplained_safe_runs(applied, status, after):
         else:
             runs.append([k, k])
             zero = True
-    return [(k0, k1) for k0, k1 in runs if not any(k0 - CONTROLLER_SAFE_LAG <= k < k0 for k in own)]
+    return [(k0, k1) for k0, k1 in runs if not any(k0 - lag <= k < k0 for k, lag in own.items())]
 
 
 # --- (b) bad commands --------------------------------------------------------------------------

@@ -147,10 +147,11 @@ from hosm_ros.nodes.spinning import REALTIME_SPECS, apply_realtime, init_rclpy, 
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_recorder"
-# s, steady clock: graph poll for the topics not subscribed yet. A graph query costs
-# about 0.1 ms here; each poll is up to a period more before a new topic is recorded, and
-# hosm-bringup's graph check waits for the recorder's subscriptions (0.5 s made a lock-step
-# bring-up 0.5-0.7 s longer, docs/realtime.md)
+# s, steady clock: graph poll for the topics not subscribed yet (for the whole run if one
+# never comes: /clock in real time), in this process alone and below the loop's priority.
+# A graph query costs about 0.1 ms here; each poll is up to a period more before a new
+# topic is recorded, and hosm-bringup's graph check and the simulator's wait for
+# subscribers wait for it (0.5 s before e98e332, docs/realtime.md)
 GRAPH_PERIOD = 0.1
 STATUS_PERIOD = 5.0  # s, steady clock: one status line (never per message)
 RECORDING_METADATA = "hosm_ros_recording"  # MCAP metadata record with the counts
