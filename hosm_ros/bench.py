@@ -405,27 +405,36 @@ _SUMMARY = re.compile(r"\[plant_simulator\]: summary: .*?command latency p50 ([\
 _STALLS = re.compile(r"own stalls (\d+)")
 # Its lock-step summary: the loop's own speed (sample 0 to the last, bring-up left out).
 _LOCKSTEP = re.compile(r"\[plant_simulator\]: summary: \d+ samples \(([\d.]+) s simulated\) in ([\d.]+) s wall")
+# The wall-clock stamps (s since the epoch, rcutils' log format) of its "starting" line, just
+# before sample 0, and of its summary, just after the last: the bring-up before the loop
+# and the shutdown after it.
+_STAMP = r"\[plant_simulator\] \[INFO\] \[([\d.]+)\] \[plant_simulator\]: "
+_STARTING, _ENDED = re.compile(_STAMP + "starting "), re.compile(_STAMP + "summary: ")
 
 
 def _graph(timing: str, duration: float | None, bag: Path, seed: int = 0) -> dict:
     """One ``hosm-bringup`` run: wall time, the bag's analysis, and from the simulator's
     summary, in real time its own state-to-command latency percentiles (ms) and stalls, in
-    lock-step the loop's speed (simulated s per wall s, bring-up left out)."""
+    lock-step the loop's speed (simulated s per wall s, bring-up left out) and the wall time
+    before its sample 0 and after its last (None where the log lacks the line)."""
     cmd = [sys.executable, "-m", "hosm_ros.bringup", "--mode", "siso", "--timing", timing, "--bag", str(bag),
            "--seed", str(seed)]
     if duration is not None:
         cmd += ["--duration", str(duration)]
-    started = time.perf_counter()
+    started, started_epoch = time.perf_counter(), time.time()
     subprocess.run(cmd, check=True)
-    wall = time.perf_counter() - started
+    wall, ended_epoch = time.perf_counter() - started, time.time()
     from .analysis import analyze_bag
 
     log = bag.with_suffix(".log").read_text(errors="replace")
     m, stalls, loop = _SUMMARY.search(log), _STALLS.search(log), _LOCKSTEP.search(log)
+    first, last = _STARTING.search(log), _ENDED.search(log)
     return {"wall_s": wall, "analysis": analyze_bag(bag),
             "latency_ms": tuple(map(float, m.groups())) if m else None,
             "own_stalls": int(stalls.group(1)) if stalls else None,
-            "loop_speed": float(loop.group(1)) / float(loop.group(2)) if loop else None}
+            "loop_speed": float(loop.group(1)) / float(loop.group(2)) if loop else None,
+            "before_s": float(first.group(1)) - started_epoch if first else None,
+            "after_s": ended_epoch - float(last.group(1)) if last else None}
 
 
 class BusyProcesses:
@@ -549,10 +558,14 @@ def main(argv: list[str] | None = None) -> int:
           f"(lock-step: 0); loaded-N beside {BUSY_PROCESSES} busy processes at normal priority; "
           + "; ".join(f"{name}: {load.describe()}" for name, load in loads.items()))
     print(format_report([(name, row["analysis"]) for name, row in rows.items()]))
-    lock, speed = rows["lockstep"]["analysis"].metrics, rows["lockstep"]["loop_speed"]
+    row = rows["lockstep"]
+    lock, speed = row["analysis"].metrics, row["loop_speed"]
+    seconds = "; ".join(f"{row[key]:.2f} s {what}" for key, what in (("before_s", "before sample 0"),
+                                                                     ("after_s", "after the last"))
+                        if row[key] is not None)
     print(f"lock-step run: the loop at {'n/a' if speed is None else f'{speed:.2f}'} x real time (the simulator's "
-          f"sample 0 to its last); {lock.duration_s / rows['lockstep']['wall_s']:.2f} x with bring-up and shutdown "
-          f"({rows['lockstep']['wall_s']:.1f} s for {lock.duration_s:.2f} s simulated)")
+          f"sample 0 to its last); {lock.duration_s / row['wall_s']:.2f} x with bring-up and shutdown "
+          f"({row['wall_s']:.1f} s for {lock.duration_s:.2f} s simulated" + (f": {seconds})" if seconds else ")"))
     if args.realtime_runs:
         print(against_floor(rows, loads, floors["tuned"]))
         spread = lockstep_spread(args.seeds)
