@@ -22,6 +22,7 @@ plant_simulator:
     command_timeout: 0.005      # s, realtime: no new command for longer -> safe command 0 V; > sampling_period (1e-4 .. 10), settable at run time
     u_max: 10.0                 # V, commands with |u| above (or not finite) are rejected, never applied (0.1 .. 100)
     wait_for_subscribers: 1     # /actuator/state subscriptions needed before sample 0; 0 = none
+    wait_for_subscriptions: ""  # 'NODE /TOPIC, ...': also wait for these nodes' subscriptions; "" = none
     graph_timeout: 0.0          # s, exit 1 if the graph is not connected by then; 0 = wait forever
     settle_time: 0.2            # s (wall), wait after the graph is connected, before sample 0
     realtime_priority: 0        # realtime: SCHED_FIFO priority of all its threads (1 .. 98); 0 = normal scheduling

@@ -17,16 +17,19 @@ What it does
     run's overrides, on this machine only (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``)
     and on ``ROS_DOMAIN_ID`` (inherited, else chosen and printed).
 
-    Order: recorder, controller and reference first (and ``hardware_driver``
-    with ``--driver hardware``); once a graph query shows their endpoints (the
-    controller subscribed to ``/actuator/state`` and ``/reference``, the
-    recorder to the topics that have publishers), the simulator, which itself
-    waits for its subscribers (controller, reference and recorder) and a command publisher
-    before sample 0; or, on the hardware path, ``fake_daq`` (``--daq fake``),
-    the board whose samples pace the driver, or nothing (a real board, on the
-    parameter file's ``daq_address``/``daq_port``: already sending). In
-    lock-step every node but the simulator runs on ``use_sim_time``; the
-    simulator is the clock (the hardware path is real time only).
+    Order: with the simulator, all at once; the simulator waits, before its
+    sample 0, for its subscribers (controller, reference and recorder), a
+    command publisher and the subscriptions of :data:`ENDPOINTS` (the
+    controller's to ``/reference``, the recorder's to the command, the status
+    and the reference: ``wait_for_subscriptions``), then its ``settle_time``.
+    On the hardware path the driver publishes as soon as the board sends, so
+    recorder, controller, reference and ``hardware_driver`` come first, and
+    once a graph query (rclpy, from here) shows their :data:`ENDPOINTS`,
+    ``fake_daq`` (``--daq fake``), the board whose samples pace the driver, or
+    nothing (a real board, on the parameter file's
+    ``daq_address``/``daq_port``: already sending). In lock-step every node but
+    the simulator runs on ``use_sim_time``; the simulator is the clock (the
+    hardware path is real time only).
 
     Real time: every node also gets ``--params-file`` of the real-time overlay
     (``--realtime``, default ``config/realtime.yaml``, the file the launch file
@@ -43,9 +46,9 @@ What it does
     ``--duration`` (default: the task's duration, from the parameter file; with
     a real board, bring-up waits that long itself); bring-up then stops the
     controller, the reference and the driver (SIGINT to their process groups),
-    gives the recorder :data:`DRAIN_TIME` to write what it still holds, stops
-    it, and SIGKILLs whatever has not exited :data:`STOP_TIMEOUT` after its
-    SIGINT. Ctrl-C does the same at once.
+    then, once they have exited, the recorder (it takes what its subscriptions
+    still hold before it closes the file), and SIGKILLs whatever has not exited
+    :data:`STOP_TIMEOUT` after its SIGINT. Ctrl-C does the same at once.
 
 Exit status: 0 if every node exited cleanly; 2 if a node refused its
 parameters; 1 for any other failure (a node that died, a graph that did not
@@ -86,12 +89,24 @@ DRIVERS = {"simulator": "plant_simulator", "hardware": "hardware_driver"}
 # a parameter file (every node of the graph).
 REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference", "bag_recorder")
 LOOP_NODES = ("plant_simulator", "hardware_driver", "controller")  # --rt-priority sets theirs
-GRAPH_TIMEOUT = 60.0  # s, default: controller, reference and recorder up, with endpoints
+GRAPH_TIMEOUT = 60.0  # s, default: the graph connected (ENDPOINTS), the simulator's wait or bring-up's
 GRAPH_POLL = 0.1  # s
-SIM_GRAPH_TIMEOUT = 60.0  # s, the simulator's own wait for its subscribers
 PROGRESS_PERIOD = 0.5  # s, the simulator's progress log and the progress line
 REALTIME_FILE = "realtime.yaml"  # the real-time overlay, in hosm_ros' config/ (the launch file's too)
-DRAIN_TIME = 0.25  # s, once the other nodes have exited (their last messages sent), before the recorder is stopped
+CHILD_POLL = 0.02  # s, how often the run's end (the clock child's exit) and a failed node are looked for
+# What each node shows in the graph once it is ready, (kind, topic). On the hardware path
+# bring-up's graph check waits for these before the board; with the simulator, the
+# simulator waits for the subscriptions (loop_subscriptions), and the graph starts at once.
+# A recorder subscribes to a topic once it has a publisher: its subscriptions imply the
+# controller's and the reference's publishers.
+ENDPOINTS = {
+    "controller": (("sub", "/actuator/state"), ("sub", "/reference"), ("pub", "/actuator/command"),
+                   ("pub", "/controller/status")),
+    "reference": (("pub", "/reference"),),
+    "bag_recorder": (("sub", "/actuator/command"), ("sub", "/controller/status"), ("sub", "/reference"),
+                     ("sub", "/actuator/state")),
+    "hardware_driver": (("pub", "/actuator/state"), ("sub", "/actuator/command")),
+}
 STOP_TIMEOUT = 10.0  # s, from SIGINT to SIGKILL
 NON_TTY_PROGRESS = 5.0  # s, progress line period when stderr is not a terminal
 DOMAIN_ID_RANGE = (1, 100)  # chosen ROS_DOMAIN_ID (Fast DDS accepts 0-101 on Linux)
@@ -244,6 +259,14 @@ def realtime_settings(path: Path, loop_priority: int | None = None) -> dict[str,
     return out
 
 
+def loop_subscriptions(record: bool) -> str:
+    """The simulator's ``wait_for_subscriptions`` for the graph of the simulator path (the
+    controller and the reference, and the recorder if ``record``): every subscription of
+    :data:`ENDPOINTS`' nodes, ``'NODE /TOPIC, ...'`` (the launch file's too)."""
+    nodes = ("controller", "reference") + (("bag_recorder",) if record else ())
+    return ", ".join(f"{node} {topic}" for node in nodes for kind, topic in ENDPOINTS[node] if kind == "sub")
+
+
 def _command(name: str, params_files: list[Path], overrides: dict) -> list[str]:
     exe = Path(sys.executable).parent / name
     module = "drivers" if name == "fake_daq" else "nodes"
@@ -349,8 +372,8 @@ class Bringup:
         # starts the task).
         state_subscribers = 2 + (not a.no_bag)
         sim = {"timing": a.timing, "duration": self.duration,
-               "wait_for_subscribers": state_subscribers, "graph_timeout": SIM_GRAPH_TIMEOUT,
-               "progress_period": PROGRESS_PERIOD}
+               "wait_for_subscribers": state_subscribers, "wait_for_subscriptions": loop_subscriptions(not a.no_bag),
+               "graph_timeout": a.graph_timeout, "progress_period": PROGRESS_PERIOD}
         if a.seed is not None:
             sim["seed"] = a.seed
         if a.mass is not None:
@@ -500,7 +523,8 @@ class Bringup:
 
     # -- graph -------------------------------------------------------------------------
     def _wait_for_graph(self) -> None:
-        """Until the controller, reference, recorder (and driver) show their endpoints (rclpy query)."""
+        """Until the controller, reference, recorder and driver show their :data:`ENDPOINTS`
+        (rclpy query; the hardware path's: imported here, the simulator path runs without)."""
         import rclpy
         from rclpy.signals import SignalHandlerOptions
 
@@ -533,15 +557,7 @@ class Bringup:
         waiting a minute for an endpoint the live node had.)"""
         names = {n for n, ns in node.get_node_names_and_namespaces() if ns == "/"}
         missing = []
-        want = {
-            "controller": (("sub", "/actuator/state"), ("sub", "/reference"), ("pub", "/actuator/command"),
-                           ("pub", "/controller/status")),
-            "reference": (("pub", "/reference"),),
-            "bag_recorder": (("sub", "/actuator/command"), ("sub", "/controller/status"), ("sub", "/reference"))
-            + ((("sub", "/actuator/state"),) if self.hardware else ()),  # the driver publishes before the board
-            "hardware_driver": (("pub", "/actuator/state"), ("sub", "/actuator/command")),
-        }
-        for name, needs in want.items():
+        for name, needs in ENDPOINTS.items():
             if name not in self.children:
                 continue
             if name not in names:
@@ -577,8 +593,9 @@ class Bringup:
                     pass
                 child.proc.wait()
 
-    def stop(self, drain: float = 0.0) -> None:
-        """SIGINT the nodes still running (the recorder last, after ``drain`` s); reap them."""
+    def stop(self) -> None:
+        """SIGINT the nodes still running, the recorder once the others have exited (their
+        last messages sent: it takes what its subscriptions hold before it closes); reap them."""
         self._stopping = True
         first = [c for n, c in self.children.items() if n != "bag_recorder"]
         for child in first:
@@ -586,8 +603,6 @@ class Bringup:
         self._reap(first, STOP_TIMEOUT)
         recorder = self.children.get("bag_recorder")
         if recorder is not None:
-            if drain > 0 and recorder.returncode is None:
-                time.sleep(drain)
             self._interrupt(recorder)
             self._reap([recorder], STOP_TIMEOUT)
 
@@ -614,17 +629,20 @@ class Bringup:
         # The child whose end is the run's: the simulator, or fake_daq; a real board: none
         # (bring-up waits --duration itself).
         clock = self.children.get("plant_simulator") or self.children.get("fake_daq")
-        self._start([child for child in self.children.values() if child is not clock], log)
-        try:
-            self._wait_for_graph()
-        except HosmError as exc:
-            self._say(f"hosm-bringup: error: {exc}")
-            return self._report(1)
-        if self._failed():
-            return self._report(1)
+        if self.hardware:
+            self._start([child for child in self.children.values() if child is not clock], log)
+            try:
+                self._wait_for_graph()
+            except HosmError as exc:
+                self._say(f"hosm-bringup: error: {exc}")
+                return self._report(1)
+            if self._failed():
+                return self._report(1)
+            if clock is not None:
+                self._start([clock], log)
+        else:  # the simulator waits for the graph itself (wait_for_subscriptions)
+            self._start(list(self.children.values()), log)
         start = time.monotonic()
-        if clock is not None:
-            self._start([clock], log)
         last_line = 0.0
         period = PROGRESS_PERIOD if sys.stderr.isatty() else NON_TTY_PROGRESS
         while clock.returncode is None if clock is not None else time.monotonic() - start < self.duration:
@@ -639,10 +657,16 @@ class Bringup:
                                  + f", t = {t:.2f} s simulated, {rate} samples/s, {now - start:.1f} s wall")
                 else:  # the board keeps the time: no progress log
                     self._status(f"hosm-bringup: {now - start:.1f} of {self.duration:g} s")
-            time.sleep(0.1)
+            if clock is not None:
+                try:
+                    clock.proc.wait(timeout=CHILD_POLL)
+                except subprocess.TimeoutExpired:
+                    pass
+            else:
+                time.sleep(CHILD_POLL)
         if clock is not None and clock.returncode != 0:
             return self._report(1)
-        self.stop(drain=DRAIN_TIME)
+        self.stop()
         status = self._report(0)
         if self.bag is not None:
             self._say(f"hosm-bringup: bag {self.bag}" + ("" if self.bag.exists() else " (NOT WRITTEN)"))

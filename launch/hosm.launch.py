@@ -17,11 +17,14 @@ real board on the parameter file's ``daq_address``/``daq_port``). In real time
 the package's ``config/realtime.yaml``, which ``hosm-bringup`` reads too) is passed
 after ``params`` to every node; ``fake_daq`` gets ``hardware_driver``'s priority.
 In lock-step every node is started under ``chrt -f`` at the loop's priority (the
-loop then goes as fast as its messages, not as the scheduler lets it). Differences from
-``hosm-bringup``: no check that the graph is connected before the simulator starts
-(its own wait covers its subscribers; ``fake_daq`` starts with the rest and waits
-for the driver's first command), and the launch ends when the simulator or
-``fake_daq`` exits (``duration`` > 0; with a real board, on Ctrl-C).
+loop then goes as fast as its messages, not as the scheduler lets it). With the
+simulator, as with ``hosm-bringup``, every node starts at once and the simulator waits
+before sample 0 until the graph is connected (its subscribers, and the subscriptions
+of ``hosm_ros.bringup.loop_subscriptions``: the controller's and the recorder's).
+Differences from ``hosm-bringup``: on the hardware path no check that the graph is
+connected before the board starts (``fake_daq`` starts with the rest and waits for
+the driver's first command), and the launch ends when the simulator or ``fake_daq``
+exits (``duration`` > 0; with a real board, on Ctrl-C).
 """
 
 import datetime
@@ -39,7 +42,7 @@ from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
-REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference", "bag_recorder")
+from hosm_ros.bringup import REALTIME_NODES, loop_subscriptions
 
 
 def _may_set_fifo(priority: int) -> bool:
@@ -109,7 +112,7 @@ def _graph(context):
     else:
         clock = node("plant_simulator", prefix=prefix, parameters=files["plant_simulator"] + [{
             "timing": value["timing"], "duration": float(value["duration"]), "graph_timeout": 60.0,
-            "wait_for_subscribers": 3 if record else 2,
+            "wait_for_subscribers": 3 if record else 2, "wait_for_subscriptions": loop_subscriptions(record),
             **({"plant": value["plant"]} if value["plant"] else {})}])
     return actions + [clock, RegisterEventHandler(OnProcessExit(
         target_action=clock, on_exit=[EmitEvent(event=Shutdown(reason="run done"))]))]

@@ -198,6 +198,7 @@ BAD = [
     ("plant_simulator", "timing:=bogus", "timing"),
     ("plant_simulator", "seed:=1.5", "seed"),
     ("plant_simulator", "p_p0:=8.0e5", "p_p0"),  # in the table's range, above p_supply: PlantParams says so
+    ("plant_simulator", "wait_for_subscriptions:=controller", "wait_for_subscriptions"),  # no topic
     ("controller", "mode:=bogus", "mode"),
     ("controller", "sampling_period:=0.0", "sampling_period"),
     ("controller", "gains_file:=gains_paper.csv", "sampling_period"),  # not holdable at 1 ms
@@ -488,6 +489,42 @@ def test_reference_waits_for_its_subscribers_in_real_time(graph):
             assert len(capture.messages) >= 50  # the look-ahead, 50 ms at 1 ms
         finally:
             node.destroy_node()
+
+
+def test_simulator_waits_for_the_named_subscriptions(graph):
+    """wait_for_subscriptions: sample 0 waits until the graph shows a subscription of
+    each named node on its topic; another node's subscription there does not count, and
+    the timeout names what is missing (bring-up and the launch file start the graph at
+    once on this wait)."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from hosm_ros.nodes.plant_simulator import GraphTimeout, PlantSimulator
+    from hosm_ros_msgs.msg import Reference
+
+    topic, probe = f"/{_unique('probe_topic')}", _unique("probe")
+    sim = PlantSimulator(parameter_overrides=[
+        Parameter("timing", value="lockstep"), Parameter("wait_for_subscribers", value=0),
+        Parameter("wait_for_subscriptions", value=f"{probe} {topic}"), Parameter("graph_timeout", value=1.0),
+        Parameter("settle_time", value=0.0)])
+    executor = SingleThreadedExecutor()
+    executor.add_node(sim)
+    other = graph.create_subscription(Reference, topic, lambda msg: None, 10)  # the wrong node
+    named = None
+    try:
+        with pytest.raises(GraphTimeout, match=f"no subscription yet of: {probe} {topic}"):
+            sim.wait_for_graph(executor)
+        named = rclpy.create_node(probe)
+        named.create_subscription(Reference, topic, lambda msg: None, 10)
+        sim.values["graph_timeout"] = GRAPH_TIMEOUT
+        start = time.monotonic()
+        sim.wait_for_graph(executor)
+        assert time.monotonic() - start < GRAPH_TIMEOUT
+    finally:
+        graph.destroy_subscription(other)
+        if named is not None:
+            named.destroy_node()
+        executor.remove_node(sim)
+        sim.destroy_node()
 
 
 def test_config_files_resolve():

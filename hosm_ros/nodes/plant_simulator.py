@@ -72,8 +72,12 @@ and driver in one), which has no lifecycle, and it starts at once so that
 the managed driver.
 
 Both wait, before sample 0, until ``/actuator/state`` has ``wait_for_subscribers``
-matched subscriptions and ``/actuator/command`` a publisher (0: no wait), then
-``settle_time`` more. With ``duration`` > 0 the node publishes
+matched subscriptions and ``/actuator/command`` a publisher (0: no wait), and until
+each ``NODE /TOPIC`` of ``wait_for_subscriptions`` shows a subscription of that node
+on that topic in the graph (``hosm-bringup`` and the launch file name the
+controller's and the recorder's, so that a graph started all at once is connected
+before sample 0: the recorder's command, status and reference subscriptions
+included), then ``settle_time`` more. With ``duration`` > 0 the node publishes
 ``round(duration / T) + 1`` samples (those of ``hosm-sim --duration``), waits for
 the last answer, logs a summary and exits with status 0.
 """
@@ -127,6 +131,9 @@ SPECS = [
               "rejected, never applied", min=0.1, max=100.0),
     ParamSpec("wait_for_subscribers", int, 1, "", "subscriptions /actuator/state needs before sample 0 "
               "(plus a /actuator/command publisher); 0 starts at once", min=0, max=100),
+    ParamSpec("wait_for_subscriptions", str, "", "", "'NODE /TOPIC, NODE /TOPIC, ...': before sample 0, also "
+              "wait until the graph shows a subscription of each node (by name) on its topic (\"\": none)",
+              read_only=True),
     ParamSpec("graph_timeout", float, 0.0, "s", "give up (exit 1) if the graph is not connected "
               "after this long (0: wait forever)", min=0.0, max=3600.0),
     ParamSpec("settle_time", float, 0.2, "s", "wall time to wait once the graph is connected, "
@@ -188,6 +195,24 @@ class GraphTimeout(HosmError):
     """The graph did not connect within ``graph_timeout``."""
 
 
+def subscription_pairs(text: str) -> list[tuple[str, str]]:
+    """``[(node, topic)]`` of ``wait_for_subscriptions``, comma-separated ``NODE /TOPIC`` entries.
+
+    Raises
+    ------
+    ParameterError
+        ``wait_for_subscriptions``, naming the entry that is not a node name and an
+        absolute topic."""
+    pairs = []
+    for entry in (e.strip() for e in text.split(",")) if text.strip() else ():
+        words = entry.split()
+        if len(words) != 2 or words[0].startswith("/") or not words[1].startswith("/"):
+            raise ParameterError("wait_for_subscriptions", f"entry {entry!r}: expected 'NODE /TOPIC', a node name "
+                                                           f"and an absolute topic, e.g. 'bag_recorder /actuator/command'")
+        pairs.append((words[0], words[1]))
+    return pairs
+
+
 
 
 
@@ -208,6 +233,7 @@ class PlantSimulator(Node):
         self.samples = round(v["duration"] / self.params.sampling_period) + 1 if v["duration"] > 0 else None
         if self.timing == "realtime":
             self._check_command_timeout(v["command_timeout"])
+        self._wait_for = subscription_pairs(v["wait_for_subscriptions"])
 
         self.get_logger().info(f"parameters: {format_values(v, SPECS)}")
         for name in unknown_overrides(self, SPECS):
@@ -344,9 +370,10 @@ class PlantSimulator(Node):
 
     # -- start-up --------------------------------------------------------------------
     def wait_for_graph(self, executor) -> None:
-        """Spin until the state has enough subscriptions and the command a publisher."""
+        """Spin until the state has enough subscriptions, the command a publisher, and each
+        node of ``wait_for_subscriptions`` its subscription."""
         need = self.values["wait_for_subscribers"]
-        if need == 0:
+        if need == 0 and not self._wait_for:
             return
         timeout = self.values["graph_timeout"]
         start = time.monotonic()
@@ -354,17 +381,23 @@ class PlantSimulator(Node):
         while True:
             subs = self.state_pub.get_subscription_count()
             pubs = self.command_sub.get_publisher_count()
-            if subs >= need and pubs >= 1:
+            # By node, among each topic's endpoints (rcl asked by node answers for the first
+            # node of that name, a stale one included: see hosm_ros.bringup).
+            missing = [f"{node} {topic}" for node, topic in self._wait_for
+                       if not any(e.node_name == node for e in self.get_subscriptions_info_by_topic(topic))]
+            if subs >= need and (pubs >= 1 or need == 0) and not missing:
                 break
             if not logged:
                 self.get_logger().info(
-                    f"waiting for {need} subscription(s) on {self.state_pub.topic_name} "
-                    f"and a publisher on {self.command_sub.topic_name}")
+                    f"waiting for {need} subscription(s) on {self.state_pub.topic_name}"
+                    + (f" and a publisher on {self.command_sub.topic_name}" if need else "")
+                    + (f"; subscriptions of: {', '.join(missing)}" if missing else ""))
                 logged = True
             if timeout > 0 and time.monotonic() - start > timeout:
                 raise GraphTimeout(
                     f"graph not connected after {timeout:g} s: {self.state_pub.topic_name} has {subs} of "
-                    f"{need} subscription(s), {self.command_sub.topic_name} {pubs} publisher(s)")
+                    f"{need} subscription(s), {self.command_sub.topic_name} {pubs} publisher(s)"
+                    + (f"; no subscription yet of: {', '.join(missing)}" if missing else ""))
             executor.spin_once(timeout_sec=GRAPH_POLL)
         end = time.monotonic() + self.values["settle_time"]
         while (left := end - time.monotonic()) > 0:
@@ -396,11 +429,19 @@ class PlantSimulator(Node):
         timeout = self.values["lockstep_timeout"]
         self._wall_start = start = time.monotonic()
         last = [start]
+        # With a delay the period after sample k applies the answer of sample k - delay: it is
+        # integrated while the controller computes the answer to k, off the loop's critical
+        # path (the same steps and noise draws in the same order: hosm-sim's run, bit for bit).
+        ahead = self.params.delay > 0
         k = 0
         while self.samples is None or k < self.samples:
             stamp_ns = k * self.period_ns
             self._expected, self._answer = k, None
             self._publish(plant, k, stamp_ns)
+            more = self.samples is None or k + 1 < self.samples
+            if ahead and more:
+                self._u = pending.popleft()
+                plant.step(*self._u)
             deadline = time.monotonic() + timeout
             while self._answer is None:
                 left = deadline - time.monotonic()
@@ -416,7 +457,7 @@ class PlantSimulator(Node):
             k += 1
             self._steps = k
             self._progress(k, start, last)
-            if self.samples is None or k < self.samples:
+            if more and not ahead:
                 self._u = pending.popleft()  # the answer of delay periods ago (closedloop.simulate's rule)
                 plant.step(*self._u)
 
