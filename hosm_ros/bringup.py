@@ -45,9 +45,9 @@ What it does
     The end: the simulator (or ``fake_daq``) exits by itself after
     ``--duration`` (default: the task's duration, from the parameter file; with
     a real board, bring-up waits that long itself); bring-up then stops the
-    controller, the reference and the driver (SIGINT to their process groups),
-    then, once they have exited, the recorder (it takes what its subscriptions
-    still hold before it closes the file), and SIGKILLs whatever has not exited
+    controller, the reference, the driver and the recorder (SIGINT to their
+    process groups, all at once: the recorder takes what its subscriptions still
+    hold before it closes the file), and SIGKILLs whatever has not exited
     :data:`STOP_TIMEOUT` after its SIGINT. Ctrl-C does the same at once.
 
 Exit status: 0 if every node exited cleanly; 2 if a node refused its
@@ -594,17 +594,19 @@ class Bringup:
                 child.proc.wait()
 
     def stop(self) -> None:
-        """SIGINT the nodes still running, the recorder once the others have exited (their
-        last messages sent: it takes what its subscriptions hold before it closes); reap them."""
+        """SIGINT the nodes still running, all at once; reap them.
+
+        The recorder with the others: at the run's end the loop's last messages are in its
+        subscriptions already (the simulator exits once its subscribers have acknowledged its
+        last samples, and the controller's last command and status went out before the
+        simulator took that command), and it takes what they hold before it closes the
+        file; no node publishes on its way out. (Until 2026-12-24 the recorder was stopped
+        0.25 s after the others had exited: 0.35 s more of every run.)"""
         self._stopping = True
-        first = [c for n, c in self.children.items() if n != "bag_recorder"]
-        for child in first:
+        children = list(self.children.values())
+        for child in children:
             self._interrupt(child)
-        self._reap(first, STOP_TIMEOUT)
-        recorder = self.children.get("bag_recorder")
-        if recorder is not None:
-            self._interrupt(recorder)
-            self._reap([recorder], STOP_TIMEOUT)
+        self._reap(children, STOP_TIMEOUT)
 
     # -- main loop ---------------------------------------------------------------------
     def run(self) -> int:
