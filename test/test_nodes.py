@@ -347,6 +347,28 @@ def controller(graph):
     node.destroy_node()
 
 
+def test_controller_subscribes_once_it_is_active(graph):
+    """Its state and reference subscriptions come after autostart: the simulator (before
+    sample 0) and the reference (before its task) wait for them, so that they wait for a
+    controller that answers, not for one still checking its gain table."""
+    from hosm_ros.nodes.controller import Controller
+    from hosm_ros.nodes.managed import state_label
+
+    class Probe(Controller):
+        def create_subscription(self, msg_type, topic, *args, **kwargs):
+            seen.append((topic, state_label(self)))
+            return super().create_subscription(msg_type, topic, *args, **kwargs)
+
+    for autostart, state in ((True, "active"), (False, "unconfigured")):
+        seen = []
+        node = Probe(parameter_overrides=[Parameter("autostart", value=autostart)])
+        try:
+            assert [entry for entry in seen if entry[0] in ("actuator/state", "reference")] == [
+                ("actuator/state", state), ("reference", state)], seen
+        finally:
+            node.destroy_node()
+
+
 def _captured(node):
     node.command_pub, node.status_pub = Capture(), Capture()
     return node.command_pub.messages, node.status_pub.messages
@@ -466,7 +488,9 @@ class _CountingCapture(Capture):
 def test_reference_waits_for_its_subscribers_in_real_time(graph):
     """Real time, wait_for_subscribers = 2: nothing goes out with one subscription (a
     late one would get only the last 200 and count the rest lost); with two, samples
-    from now on; the first state starts it without them (the loop runs)."""
+    from now on; the first state starts the rest without them (the loop runs), and the
+    task only once they are there (on the hardware path the driver publishes before the
+    controller is up)."""
     from hosm_ros.nodes.reference import ReferenceNode
 
     for trigger in ("subscribers", "state"):
@@ -483,6 +507,14 @@ def test_reference_waits_for_its_subscribers_in_real_time(graph):
             else:
                 node._on_first_state(_state(0, before))
                 node._publish_due()
+                # The loop runs, the controller not subscribed: the rest, and no task yet.
+                assert node.delay is None
+                rest = Trajectory(TrajectoryParams()).sample(-1e-3).position
+                assert {m.position for m in capture.messages} == {rest}
+                published = node._next
+                capture.subscriptions = 2
+                node._publish_due()
+                assert node.delay is not None and node.delay >= published
             first = capture.messages[0]
             assert first.sample == 0
             assert first.header.stamp.sec * 1_000_000_000 + first.header.stamp.nanosec >= before - 1_000_000

@@ -304,12 +304,15 @@ class Controller(LifecycleNode):
         # Other publishers on the command topic than this node: a second controller, a foreign node.
         self._command_pubs = PublisherCheck(self, self.resolve_topic_name(COMMAND_TOPIC), exclude_self=True)
         self.diagnostics = Diagnostics(self, "loop", self._report)
-        # Endpoints last: once they are in the graph, the node is ready.
+        autostart(self, self._transitions)
+        # Endpoints last: once they are in the graph, the node is ready; with autostart,
+        # configured and active (the gain table's check takes a tenth of a second), so that
+        # what waits for them, the simulator before sample 0 and the reference before its
+        # task, waits for a controller that answers.
         self.state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_state,
                                                   qos.STATE_LATEST)
         self.reference_sub = self.create_subscription(Reference, "reference", self._on_reference,
                                                       qos.REFERENCE)
-        autostart(self, self._transitions)
 
     def _warn(self, key: str, text) -> None:
         """A warning from the 1 kHz loop: at most one per LOG_PERIOD s and key, cheaply

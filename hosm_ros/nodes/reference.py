@@ -34,11 +34,18 @@ Timing
         grid (when the controller is between two states): the initial
         rest until the first ``/actuator/state`` sample arrives (the loop runs; the
         subscription is then dropped), then the task from ``start_delay`` after
-        the later of this node's start and the plant's sample 0 (the first
+        the later of this node's start, the plant's sample 0 (the first
         sample's stamp less ``sample`` periods, so a node that saw the stream
-        late, discovery being slow, still starts on time; never before what was
-        already published: what is published stays). The controller so has a
-        reference, holding the start position, from the simulator's first sample.
+        late, discovery being slow, still starts on time) and, with
+        ``wait_for_subscribers``, the moment ``/reference`` has that many
+        subscriptions (never before what was already published: what is published
+        stays). The controller so has a reference, holding the start position, from
+        the simulator's first sample; and on the hardware path, where the driver
+        publishes states as soon as the board sends, the task does not start before
+        the controller has subscribed (it does once it is active): a controller
+        slow to start, on a loaded machine, found the carriage already on its way
+        (31-124 mm of error in 4 of 12 launches of ``driver:=hardware daq:=fake``,
+        2026-12-24, before this rule).
 
 In real time the node takes the real-time settings (``realtime_priority``,
 ``cpu_affinity``, ``lock_memory``, :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`):
@@ -105,8 +112,8 @@ SPECS = [
     ParamSpec("start_delay", float, 0.0, "s", "initial rest before the task starts (rounded to "
               "whole periods)", min=0.0, max=1e5),
     ParamSpec("wait_for_subscribers", int, 0, "", "real time: publish nothing until /reference has this "
-              "many subscriptions (the controller, the recorder), or the first state arrives; 0 = at once",
-              min=0, max=100),
+              "many subscriptions (the controller, the recorder), or the first state arrives (then the rest, "
+              "and the task once they are there); 0 = at once", min=0, max=100),
     *REALTIME_SPECS,
 ]
 _TRAJECTORY_FIELDS = ("y_low", "y_high", "v_max", "a_max", "rest_initial", "rest_middle", "rest_final",
@@ -152,6 +159,7 @@ class ReferenceNode(Node):
         self._msg = Reference()
         self._start_ns: int | None = None
         self._next = 0  # next sample index to publish
+        self._k_zero: int | None = None  # real time: the plant's sample 0, while the task waits for subscribers
         self._hot: HotSubscriptions | None = None
         if self.lockstep:
             self._start(0)
@@ -211,13 +219,24 @@ class ReferenceNode(Node):
         # samples already published.
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         k_zero = max((stamp - msg.sample * self.period_ns - self._start_ns) // self.period_ns, 0)
-        self.delay = max(k_zero + self._delay_samples, self._next)
         self.destroy_subscription(self._state_sub)
         self._state_sub = None
-        late = "" if self.delay == k_zero + self._delay_samples else " (late: after what was already published)"
-        self.get_logger().info(f"first state sample {msg.sample}: the task starts at reference sample "
-                               f"{self.delay}, {(self.delay - k_zero) * self.period:.3f} s after the later of "
-                               f"this node's start and the plant's sample 0{late}")
+        count = self.reference_pub.get_subscription_count()
+        if count < self._wait_for:  # the rest goes on until they are there (_publish_due)
+            self._k_zero = k_zero
+            self.get_logger().info(f"first state sample {msg.sample}: the task waits for {self._wait_for} "
+                                   f"subscription(s) on /reference ({count} so far)")
+            return
+        self._begin_task(k_zero, f"first state sample {msg.sample}: ",
+                         "the later of this node's start and the plant's sample 0")
+
+    def _begin_task(self, k_from: int, head: str, what: str) -> None:
+        """The task from ``start_delay`` after reference sample ``k_from`` (``what`` it is),
+        or after what was already published; logged after ``head``."""
+        self.delay = max(k_from + self._delay_samples, self._next)
+        late = "" if self.delay == k_from + self._delay_samples else " (late: after what was already published)"
+        self.get_logger().info(f"{head}the task starts at reference sample {self.delay}, "
+                               f"{(self.delay - k_from) * self.period:.3f} s after {what}{late}")
 
     def _publish_due(self) -> None:
         if self._start_ns is None:
@@ -228,6 +247,12 @@ class ReferenceNode(Node):
             if count < self._wait_for:
                 return
             self._start_now(f"{count} subscription(s) on /reference")
+        if self._k_zero is not None and self.delay is None:
+            count = self.reference_pub.get_subscription_count()
+            if count >= self._wait_for:
+                now_k = (time.time_ns() - self._start_ns) // self.period_ns
+                self._begin_task(max(self._k_zero, now_k), f"{count} subscription(s) on /reference: ",
+                                 "the later of this node's start, the plant's sample 0 and now")
         self._publish_until(time.time_ns())
 
     # -- diagnostics -----------------------------------------------------------------
@@ -240,6 +265,8 @@ class ReferenceNode(Node):
         if self._next > 0 and not self.lockstep and self._start_ns is not None:
             ahead_ms = ((self._start_ns + (self._next - 1) * self.period_ns) - time.time_ns()) * 1e-6
         task = ("waiting for subscribers on /reference" if self._start_ns is None
+                else "the loop runs; the task waits for subscribers on /reference" if self._k_zero is not None
+                and self.delay is None
                 else "waiting for the first state sample" if self.delay is None
                 else f"task from reference sample {self.delay}")
         values = {"samples_published": self._next, "rate_hz": self._window.rate(d["published"]),
