@@ -43,9 +43,9 @@ Timing
         the simulator's first sample; and on the hardware path, where the driver
         publishes states as soon as the board sends, the task does not start before
         the controller has subscribed (it does once it is active): a controller
-        slow to start, on a loaded machine, found the carriage already on its way
-        (31-124 mm of error in 4 of 12 launches of ``driver:=hardware daq:=fake``,
-        2026-12-24, before this rule).
+        slow to start, on a busy machine, found the carriage already on its way
+        (31-207 mm of error in 5 of 16 launches of ``driver:=hardware daq:=fake``,
+        2026-12-24, before this rule; 0 of 4 beside two busy processes after it).
 
 In real time the node takes the real-time settings (``realtime_priority``,
 ``cpu_affinity``, ``lock_memory``, :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`):
