@@ -45,10 +45,12 @@ What it does
     The end: the simulator (or ``fake_daq``) exits by itself after
     ``--duration`` (default: the task's duration, from the parameter file; with
     a real board, bring-up waits that long itself); bring-up then stops the
-    controller, the reference, the driver and the recorder (SIGINT to their
-    process groups, all at once: the recorder takes what its subscriptions still
-    hold before it closes the file), and SIGKILLs whatever has not exited
-    :data:`STOP_TIMEOUT` after its SIGINT. Ctrl-C does the same at once.
+    controller, the reference and the driver (SIGINT to their process groups),
+    and the recorder (it takes what its subscriptions still hold before it
+    closes the file): with them when the simulator ended the run (its last
+    samples acknowledged), else once they have exited; it SIGKILLs whatever has
+    not exited :data:`STOP_TIMEOUT` after its SIGINT. Ctrl-C does the same at
+    once, the recorder last.
 
 Exit status: 0 if every node exited cleanly; 2 if a node refused its
 parameters; 1 for any other failure (a node that died, a graph that did not
@@ -82,14 +84,16 @@ from .paths import config_file, use_fastdds_profile
 
 __all__ = ["main", "build_parser", "NODES", "realtime_settings"]
 
-NODES = ("bag_recorder", "controller", "reference", "plant_simulator")  # start order, --driver simulator
-HARDWARE_NODES = ("bag_recorder", "controller", "reference", "hardware_driver", "fake_daq")  # --driver hardware
+NODES = ("bag_recorder", "controller", "reference", "plant_simulator")  # --driver simulator, started at once
+HARDWARE_NODES = ("bag_recorder", "controller", "reference", "hardware_driver", "fake_daq")  # --driver hardware,
+# in this order: the board last, once the graph is connected
 DRIVERS = {"simulator": "plant_simulator", "hardware": "hardware_driver"}
 # Nodes that declare the real-time parameters (spinning.REALTIME_SPECS) and get the overlay as
 # a parameter file (every node of the graph).
 REALTIME_NODES = ("plant_simulator", "hardware_driver", "controller", "reference", "bag_recorder")
 LOOP_NODES = ("plant_simulator", "hardware_driver", "controller")  # --rt-priority sets theirs
 GRAPH_TIMEOUT = 60.0  # s, default: the graph connected (ENDPOINTS), the simulator's wait or bring-up's
+GRAPH_TIMEOUT_MAX = 3600.0  # s, the simulator's graph_timeout's range
 GRAPH_POLL = 0.1  # s
 PROGRESS_PERIOD = 0.5  # s, the simulator's progress log and the progress line
 REALTIME_FILE = "realtime.yaml"  # the real-time overlay, in hosm_ros' config/ (the launch file's too)
@@ -107,6 +111,10 @@ ENDPOINTS = {
                      ("sub", "/actuator/state")),
     "hardware_driver": (("pub", "/actuator/state"), ("sub", "/actuator/command")),
 }
+# And on the simulator's own topics, which the hardware path lacks: the reference's state
+# subscription (in real time it drops it at the first state, so bring-up's check, made while
+# the driver's states flow, cannot ask for it) and the recorder's to the truth.
+SIMULATOR_SUBSCRIPTIONS = (("reference", "/actuator/state"), ("bag_recorder", "/plant/truth"))
 STOP_TIMEOUT = 10.0  # s, from SIGINT to SIGKILL
 NON_TTY_PROGRESS = 5.0  # s, progress line period when stderr is not a terminal
 DOMAIN_ID_RANGE = (1, 100)  # chosen ROS_DOMAIN_ID (Fast DDS accepts 0-101 on Linux)
@@ -158,7 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="realtime: SCHED_FIFO priority of the loop (driver side and controller) instead of "
                          "the overlay's; 0 = no real-time settings at all (normal scheduling everywhere)")
     ap.add_argument("--graph-timeout", type=float, default=GRAPH_TIMEOUT,
-                    help=f"s to wait for the nodes to connect (default {GRAPH_TIMEOUT:g})")
+                    help=f"s to wait for the nodes to connect, the simulator's wait before its sample 0 or, on "
+                         f"the hardware path, bring-up's before the board (default {GRAPH_TIMEOUT:g}; at most "
+                         f"{GRAPH_TIMEOUT_MAX:g})")
     ap.add_argument("--log", default=None, help="log file of the nodes' output (default: beside the bag)")
     return ap
 
@@ -261,10 +271,14 @@ def realtime_settings(path: Path, loop_priority: int | None = None) -> dict[str,
 
 def loop_subscriptions(record: bool) -> str:
     """The simulator's ``wait_for_subscriptions`` for the graph of the simulator path (the
-    controller and the reference, and the recorder if ``record``): every subscription of
-    :data:`ENDPOINTS`' nodes, ``'NODE /TOPIC, ...'`` (the launch file's too)."""
+    controller and the reference, and the recorder if ``record``): their subscriptions of
+    :data:`ENDPOINTS` and :data:`SIMULATOR_SUBSCRIPTIONS`, ``'NODE TOPIC, ...'``, the
+    topics relative (the simulator resolves them in its namespace: a namespaced graph
+    waits for its own); the launch file's too."""
     nodes = ("controller", "reference") + (("bag_recorder",) if record else ())
-    return ", ".join(f"{node} {topic}" for node in nodes for kind, topic in ENDPOINTS[node] if kind == "sub")
+    pairs = [(node, topic) for node in nodes for kind, topic in ENDPOINTS[node] if kind == "sub"]
+    pairs += [(node, topic) for node, topic in SIMULATOR_SUBSCRIPTIONS if node in nodes]
+    return ", ".join(f"{node} {topic.lstrip('/')}" for node, topic in pairs)
 
 
 def _command(name: str, params_files: list[Path], overrides: dict) -> list[str]:
@@ -320,6 +334,8 @@ class Bringup:
             raise ParameterError("sampling_period", f"differs between the nodes of {str(self.params_file)!r}: "
                                  + ", ".join(f"{node} {T:g} s" for node, T in periods.items())
                                  + "; the loop has one period")
+        if not 0 < args.graph_timeout <= GRAPH_TIMEOUT_MAX:
+            raise ParameterError("--graph-timeout", f"must be in (0, {GRAPH_TIMEOUT_MAX:g}] s, got {args.graph_timeout}")
         if args.duration is not None and not args.duration > 0:
             raise ParameterError("--duration", f"must be > 0 s, got {args.duration}")
         if args.rt_priority is not None and not 0 <= args.rt_priority <= 98:
@@ -593,20 +609,27 @@ class Bringup:
                     pass
                 child.proc.wait()
 
-    def stop(self) -> None:
-        """SIGINT the nodes still running, all at once; reap them.
+    def stop(self, loop_ended: bool = False) -> None:
+        """SIGINT the nodes still running; reap them. The recorder after the others have
+        exited (their last messages sent; it takes what its subscriptions hold before it
+        closes), or with ``loop_ended`` (the simulator ended the run) with them.
 
-        The recorder with the others: at the run's end the loop's last messages are in its
-        subscriptions already (the simulator exits once its subscribers have acknowledged its
-        last samples, and the controller's last command and status went out before the
-        simulator took that command), and it takes what they hold before it closes the
-        file; no node publishes on its way out. (Until 2026-12-24 the recorder was stopped
-        0.25 s after the others had exited: 0.35 s more of every run.)"""
+        At the simulator's end the loop's last messages are in the recorder's subscriptions
+        already: the simulator exits once its subscribers have acknowledged its last
+        samples (0.1 s and more after the last command came), and the controller
+        publishes its last status just after that command; no node publishes on its way
+        out. (Until 2026-12-24 the recorder was stopped 0.25 s after the others had
+        exited: 0.35 s more of every run.) On the hardware path, or on Ctrl-C, the driver
+        and the controller may still be answering: the recorder goes last."""
         self._stopping = True
-        children = list(self.children.values())
-        for child in children:
+        first = [c for n, c in self.children.items() if loop_ended or n != "bag_recorder"]
+        for child in first:
             self._interrupt(child)
-        self._reap(children, STOP_TIMEOUT)
+        self._reap(first, STOP_TIMEOUT)
+        recorder = self.children.get("bag_recorder")
+        if recorder is not None and not loop_ended:
+            self._interrupt(recorder)
+            self._reap([recorder], STOP_TIMEOUT)
 
     # -- main loop ---------------------------------------------------------------------
     def run(self) -> int:
@@ -668,7 +691,7 @@ class Bringup:
                 time.sleep(CHILD_POLL)
         if clock is not None and clock.returncode != 0:
             return self._report(1)
-        self.stop()
+        self.stop(loop_ended=clock is not None and clock.name == "plant_simulator")
         status = self._report(0)
         if self.bag is not None:
             self._say(f"hosm-bringup: bag {self.bag}" + ("" if self.bag.exists() else " (NOT WRITTEN)"))

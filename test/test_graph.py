@@ -203,6 +203,7 @@ def test_hardware_path_runs_and_tracks(tmp_path, ros_env):
     (("--driver", "hardware", "--daq", "fake", "--board-watchdog", "-1"), "--board-watchdog"),
     (("--driver", "hardware", "--daq", "fake", "--board-watchdog", "inf"), "--board-watchdog"),
     (("--rt-priority", "25"), "--rt-priority"),  # not above the reference's 30 (config/realtime.yaml)
+    (("--graph-timeout", "0"), "--graph-timeout"),  # the simulator's 0 would wait for ever
 ])
 def test_bringup_refuses_a_driver_or_priority_it_cannot_run(args, option, tmp_path, ros_env):
     proc = subprocess.run([str(BIN / "hosm-bringup"), "--no-bag", *args], env=ros_env, stdin=subprocess.DEVNULL,
@@ -210,6 +211,23 @@ def test_bringup_refuses_a_driver_or_priority_it_cannot_run(args, option, tmp_pa
     assert proc.returncode == 2, proc.stderr
     assert f"error: {option}: " in proc.stderr, proc.stderr
     assert "[controller]" not in proc.stderr  # no node was started
+
+
+@pytest.mark.parametrize("record", [True, False])
+def test_bringup_starts_the_simulator_on_the_graphs_subscriptions(record, tmp_path):
+    """The graph starts at once: the simulator's wait before sample 0 names the
+    controller's, the reference's and (recording) the recorder's subscriptions, those
+    bring-up's hardware-path check looks for plus the simulator's own topics."""
+    from hosm_ros.bringup import ENDPOINTS, Bringup, build_parser
+
+    args = ["--timing", "lockstep"] + (["--bag", str(tmp_path / "x.mcap")] if record else ["--no-bag"])
+    argv = Bringup(build_parser().parse_args(args)).children["plant_simulator"].argv
+    given = next(a.split(":=", 1)[1] for a in argv if a.startswith("wait_for_subscriptions:="))
+    pairs = {tuple(entry.split()) for entry in yaml.safe_load(given).split(", ")}
+    nodes = ("controller", "bag_recorder") if record else ("controller",)
+    expected = {(node, topic.lstrip("/")) for node in nodes for kind, topic in ENDPOINTS[node] if kind == "sub"}
+    expected |= {("reference", "actuator/state")} | ({("bag_recorder", "plant/truth")} if record else set())
+    assert pairs == expected
 
 
 @pytest.mark.parametrize("overlay, message", [

@@ -491,6 +491,7 @@ def test_reference_waits_for_its_subscribers_in_real_time(graph):
     from now on; the first state starts the rest without them (the loop runs), and the
     task only once they are there (on the hardware path the driver publishes before the
     controller is up)."""
+    from hosm_ros.diagnostics import WARN
     from hosm_ros.nodes.reference import ReferenceNode
 
     for trigger in ("subscribers", "state"):
@@ -511,10 +512,11 @@ def test_reference_waits_for_its_subscribers_in_real_time(graph):
                 assert node.delay is None
                 rest = Trajectory(TrajectoryParams()).sample(-1e-3).position
                 assert {m.position for m in capture.messages} == {rest}
+                assert node._report().level == WARN  # waiting, with no end unless they come
                 published = node._next
                 capture.subscriptions = 2
                 node._publish_due()
-                assert node.delay is not None and node.delay >= published
+                assert node.delay == published  # the first sample not yet published (start_delay 0)
             first = capture.messages[0]
             assert first.sample == 0
             assert first.header.stamp.sec * 1_000_000_000 + first.header.stamp.nanosec >= before - 1_000_000

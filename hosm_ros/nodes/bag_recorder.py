@@ -150,8 +150,9 @@ NODE_NAME = "bag_recorder"
 # s, steady clock: graph poll for the topics not subscribed yet (for the whole run if one
 # never comes: /clock in real time), in this process alone and below the loop's priority.
 # A graph query costs about 0.1 ms here; each poll is up to a period more before a new
-# topic is recorded, and hosm-bringup's graph check and the simulator's wait for
-# subscribers wait for it (0.5 s before e98e332, docs/realtime.md)
+# topic is recorded, and the simulator's wait for its subscribers and for the named
+# subscriptions (wait_for_subscriptions), and hosm-bringup's graph check on the hardware
+# path, wait for it (0.5 s before e98e332, docs/realtime.md)
 GRAPH_PERIOD = 0.1
 STATUS_PERIOD = 5.0  # s, steady clock: one status line (never per message)
 RECORDING_METADATA = "hosm_ros_recording"  # MCAP metadata record with the counts

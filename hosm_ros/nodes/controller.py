@@ -579,9 +579,9 @@ class Controller(LifecycleNode):
         if not self.lockstep:
             apply_realtime(self, self.values)
         freeze_startup_objects()
-        # The references queued since the subscription was made (configure, the gain table,
-        # apply_realtime's mlockall: up to the reference's transient-local history of
-        # qos.REFERENCE depth), before any state. When the first state was served first, it
+        # The references queued since the subscription was made (apply_realtime's mlockall;
+        # before 91a57b8 also configure and the gain table: up to the reference's
+        # transient-local history of qos.REFERENCE depth), before any state. When the first state was served first, it
         # was answered without a reference, and taking them then held the loop 5-8 ms while
         # states flowed: on the hardware path, where the driver publishes before the
         # controller is up, the driver's watchdog tripped in 12 of 20 launches (2026-12-24,

@@ -13,7 +13,9 @@ Timing (parameter ``timing``)
         k and truth k (the clock first, so that a recorder on sim time logs state k
         at t_k; measured as fast as the state first, 2026-12), then wait
         (at most ``lockstep_timeout`` s of wall time) for the command answering
-        sample k, step the plant with it, k += 1. The
+        sample k, step the plant with the answer of ``delay`` samples ago (with a
+        delay of one or more, that step is taken before the wait: it does not need
+        the answer to k), k += 1. The
         samples are t_k = k T from sim time 0, the instants of
         :func:`hosm_ros.core.closedloop.simulate`, so a lock-step graph reproduces
         ``hosm-sim`` exactly. A command that does not come in time is counted
@@ -55,8 +57,8 @@ what the plant got), and a command answering a sample not published yet is
 ``ignored``, except a second answer to the same sample that is the safe
 command, which is applied (``retracted``: the controller taking its answer back
 when it faults). In lock-step the first valid answer to the awaited sample is
-the period's command and anything else is ``ignored`` (the step is taken once
-the answer is in: there is nothing left to retract).
+the period's command and anything else is ``ignored`` (the answer is in the
+plant's queue once it is in: there is nothing left to retract).
 
 Diagnostics: ``/diagnostics`` once a second of wall time, status
 ``plant_simulator: loop``, from a steady-clock timer that the loop's waits serve
@@ -73,8 +75,9 @@ the managed driver.
 
 Both wait, before sample 0, until ``/actuator/state`` has ``wait_for_subscribers``
 matched subscriptions and ``/actuator/command`` a publisher (0: no wait), and until
-each ``NODE /TOPIC`` of ``wait_for_subscriptions`` shows a subscription of that node
-on that topic in the graph (``hosm-bringup`` and the launch file name the
+each ``NODE TOPIC`` of ``wait_for_subscriptions`` shows a subscription of a node of
+that name (in any namespace) on that topic in the graph (a relative topic is
+resolved in the simulator's namespace; ``hosm-bringup`` and the launch file name the
 controller's and the recorder's, so that a graph started all at once is connected
 before sample 0: the recorder's command, status and reference subscriptions
 included), then ``settle_time`` more. With ``duration`` > 0 the node publishes
@@ -131,9 +134,9 @@ SPECS = [
               "rejected, never applied", min=0.1, max=100.0),
     ParamSpec("wait_for_subscribers", int, 1, "", "subscriptions /actuator/state needs before sample 0 "
               "(plus a /actuator/command publisher); 0 starts at once", min=0, max=100),
-    ParamSpec("wait_for_subscriptions", str, "", "", "'NODE /TOPIC, NODE /TOPIC, ...': before sample 0, also "
-              "wait until the graph shows a subscription of each node (by name) on its topic (\"\": none)",
-              read_only=True),
+    ParamSpec("wait_for_subscriptions", str, "", "", "'NODE TOPIC, NODE TOPIC, ...': before sample 0, also "
+              "wait until the graph shows a subscription of each node (by name) on its topic (relative: in "
+              "this node's namespace; \"\": none)", read_only=True),
     ParamSpec("graph_timeout", float, 0.0, "s", "give up (exit 1) if the graph is not connected "
               "after this long (0: wait forever)", min=0.0, max=3600.0),
     ParamSpec("settle_time", float, 0.2, "s", "wall time to wait once the graph is connected, "
@@ -195,21 +198,28 @@ class GraphTimeout(HosmError):
     """The graph did not connect within ``graph_timeout``."""
 
 
-def subscription_pairs(text: str) -> list[tuple[str, str]]:
-    """``[(node, topic)]`` of ``wait_for_subscriptions``, comma-separated ``NODE /TOPIC`` entries.
+def subscription_pairs(text: str, resolve) -> list[tuple[str, str]]:
+    """``[(node, topic)]`` of ``wait_for_subscriptions``, comma-separated ``NODE TOPIC``
+    entries, each topic resolved by ``resolve`` (``Node.resolve_topic_name``: relative
+    names in the node's namespace).
 
     Raises
     ------
     ParameterError
-        ``wait_for_subscriptions``, naming the entry that is not a node name and an
-        absolute topic."""
+        ``wait_for_subscriptions``, naming the entry that is not a node name and a valid
+        topic name."""
     pairs = []
     for entry in (e.strip() for e in text.split(",")) if text.strip() else ():
         words = entry.split()
-        if len(words) != 2 or words[0].startswith("/") or not words[1].startswith("/"):
-            raise ParameterError("wait_for_subscriptions", f"entry {entry!r}: expected 'NODE /TOPIC', a node name "
-                                                           f"and an absolute topic, e.g. 'bag_recorder /actuator/command'")
-        pairs.append((words[0], words[1]))
+        try:
+            if len(words) != 2 or not words[0].replace("_", "a").isalnum():
+                raise ValueError("not two words")
+            topic = resolve(words[1])
+        except Exception as exc:  # rclpy's InvalidTopicNameException and the like
+            raise ParameterError("wait_for_subscriptions", f"entry {entry!r}: expected 'NODE TOPIC', a node name and "
+                                                           f"a topic name, e.g. 'bag_recorder actuator/command' "
+                                                           f"({exc})") from None
+        pairs.append((words[0], topic))
     return pairs
 
 
@@ -233,7 +243,7 @@ class PlantSimulator(Node):
         self.samples = round(v["duration"] / self.params.sampling_period) + 1 if v["duration"] > 0 else None
         if self.timing == "realtime":
             self._check_command_timeout(v["command_timeout"])
-        self._wait_for = subscription_pairs(v["wait_for_subscriptions"])
+        self._wait_for = subscription_pairs(v["wait_for_subscriptions"], self.resolve_topic_name)
 
         self.get_logger().info(f"parameters: {format_values(v, SPECS)}")
         for name in unknown_overrides(self, SPECS):

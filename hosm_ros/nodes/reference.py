@@ -37,9 +37,10 @@ Timing
         the later of this node's start, the plant's sample 0 (the first
         sample's stamp less ``sample`` periods, so a node that saw the stream
         late, discovery being slow, still starts on time) and, with
-        ``wait_for_subscribers``, the moment ``/reference`` has that many
-        subscriptions (never before what was already published: what is published
-        stays). The controller so has a reference, holding the start position, from
+        ``wait_for_subscribers``, the first sample not yet published once
+        ``/reference`` has that many subscriptions (never before what was already
+        published: what is published stays; while it waits, ``/diagnostics`` says so,
+        WARN: a subscriber that never comes holds the rest for good). The controller so has a reference, holding the start position, from
         the simulator's first sample; and on the hardware path, where the driver
         publishes states as soon as the board sends, the task does not start before
         the controller has subscribed (it does once it is active): a controller
@@ -249,10 +250,9 @@ class ReferenceNode(Node):
             self._start_now(f"{count} subscription(s) on /reference")
         if self._k_zero is not None and self.delay is None:
             count = self.reference_pub.get_subscription_count()
-            if count >= self._wait_for:
-                now_k = (time.time_ns() - self._start_ns) // self.period_ns
-                self._begin_task(max(self._k_zero, now_k), f"{count} subscription(s) on /reference: ",
-                                 "the later of this node's start, the plant's sample 0 and now")
+            if count >= self._wait_for:  # from the first sample they can still get in time
+                self._begin_task(max(self._k_zero, self._next), f"{count} subscription(s) on /reference: ",
+                                 "the later of the plant's sample 0 and the first sample not yet published")
         self._publish_until(time.time_ns())
 
     # -- diagnostics -----------------------------------------------------------------
@@ -272,6 +272,9 @@ class ReferenceNode(Node):
         values = {"samples_published": self._next, "rate_hz": self._window.rate(d["published"]),
                   "lookahead_ms": self.lookahead_ns * 1e-6, "ahead_ms": ahead_ms,
                   "task_duration_s": self.trajectory.duration, "task": task}
+        if self._k_zero is not None and self.delay is None:  # no end unless they come: say so
+            return Report(WARN, f"the loop runs, and the task waits for {self._wait_for} subscription(s) on "
+                                f"/reference ({self.reference_pub.get_subscription_count()} so far)", values)
         if not self.lockstep and self._start_ns is not None and ahead_ms < LATE_AHEAD * 1e3:
             return Report(WARN, f"publishing late: the newest sample is {ahead_ms:.1f} ms ahead "
                                 f"(look-ahead {self.lookahead_ns * 1e-6:g} ms)", values)
