@@ -369,6 +369,31 @@ def test_controller_subscribes_once_it_is_active(graph):
             node.destroy_node()
 
 
+def _dds_threads() -> int:
+    """Threads of this process that Fast DDS started (named ``dds.*``)."""
+    tasks = Path("/proc/self/task")
+    return sum((t / "comm").read_text().startswith("dds.") for t in tasks.iterdir())
+
+
+def test_a_destroyed_controller_takes_its_participant_with_it():
+    """On a context of its own, the controller's destroy_node ends the context's DDS
+    participant (its threads) at once: left to the interpreter's exit, Fast DDS's static
+    factory deleted it under rmw_fastrtps' graph listener, a SIGSEGV about once in 40
+    lock-step runs (hosm_ros.nodes.managed.release_state_machine)."""
+    from hosm_ros.nodes.controller import Controller
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    before = _dds_threads()
+    node = Controller(context=context)
+    try:
+        assert _dds_threads() > before  # the participant's receive and event threads
+        rclpy.try_shutdown(context=context)  # as a SIGINT does, before the node goes
+    finally:
+        node.destroy_node()
+    assert _dds_threads() <= before
+
+
 def _captured(node):
     node.command_pub, node.status_pub = Capture(), Capture()
     return node.command_pub.messages, node.status_pub.messages

@@ -103,7 +103,7 @@ from hosm_ros.core.plant import PlantParams
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN
 from hosm_ros.diagnostics import ERROR, OK, WARN, Diagnostics, PublisherCheck, Report, Window, percentile_values, worst
 from hosm_ros.drivers.safety import SAFE_COMMAND  # the contract's safe command
-from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
+from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, release_state_machine, state_label
 from hosm_ros.nodes.spinning import (
     SERVICE_PERIOD,
     HotSubscriptions,
@@ -636,7 +636,8 @@ class Controller(LifecycleNode):
     def destroy_node(self):
         if self._hot is not None:
             self._hot.destroy()
-        return super().destroy_node()
+        super().destroy_node()
+        release_state_machine(self)
 
     def summary(self) -> str:
         c = self.counts

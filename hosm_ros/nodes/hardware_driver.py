@@ -117,7 +117,7 @@ from hosm_ros.drivers.backend import BACKENDS, DaqBackend, create_backend
 from hosm_ros.drivers.calibration import SENSORS, Calibration, load_calibration
 from hosm_ros.drivers.safety import APPLIED, REJECTED, RETRACTED, STALL_PERIODS, CommandWatchdog, command_verdict
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
-from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, state_label
+from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, release_state_machine, state_label
 from hosm_ros.nodes.spinning import (REALTIME_SPECS, HotSubscriptions, LoopLogger, apply_realtime,
                                      format_percentiles, freeze_startup_objects, run_node, set_stamp)
 from hosm_ros.paths import config_file
@@ -340,7 +340,8 @@ class HardwareDriver(LifecycleNode):
     def destroy_node(self):
         if self._hot is not None:
             self._hot.destroy()
-        return super().destroy_node()
+        super().destroy_node()
+        release_state_machine(self)
 
     def close(self) -> None:
         """At exit: stop the sample thread, write the safe command, close the board."""

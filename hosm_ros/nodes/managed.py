@@ -26,7 +26,7 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from hosm_ros.core.errors import HosmError
 from hosm_ros.ros_params import ParamSpec
 
-__all__ = ["AUTOSTART", "Transitions", "autostart", "state_label"]
+__all__ = ["AUTOSTART", "Transitions", "autostart", "release_state_machine", "state_label"]
 
 AUTOSTART = ParamSpec("autostart", bool, True, "", "configure and activate at start; false: stay "
                       "unconfigured until a lifecycle manager calls ~/change_state", read_only=True)
@@ -52,6 +52,23 @@ class Transitions:
 def state_label(node) -> str:
     """The node's current lifecycle state: ``unconfigured``, ``inactive``, ``active`` ..."""
     return node._state_machine.current_state[1]
+
+
+def release_state_machine(node) -> None:
+    """After ``Node.destroy_node``: destroy the node's lifecycle state machine as well.
+
+    It holds the node's rcl handle, and rclpy 7.1's ``LifecycleNode`` has no
+    ``destroy_node`` of its own, so the handle, and with the process's last node its
+    DDS participant, lived on until the interpreter's exit (the node's objects are
+    frozen out of the GC: :func:`~hosm_ros.nodes.spinning.freeze_startup_objects`).
+    There Fast DDS's static ``DomainParticipantFactory`` deleted the participant while
+    rmw_fastrtps' graph listener thread still waited on it: a controller exited with
+    SIGSEGV after its summary about once in 40 lock-step runs (core dump, 2026-12-24:
+    that thread in ``node_listener`` -> ``__rmw_wait`` ->
+    ``DataReaderHistory::get_first_untaken_info``, the main thread in
+    ``~DomainParticipantFactory`` from ``exit``). Released here, the participant goes
+    with the node, while the process still runs."""
+    node._state_machine.destroy_when_not_in_use()
 
 
 def autostart(node, transitions: Transitions) -> None:
