@@ -125,10 +125,11 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
                              str(REALTIME_DURATION), timeout=120)
     busy = "; " + load.describe()
     m = re.search(r"summary: (\d+) samples in [0-9.]+ s wall, (\d+) skipped.*?answered in period \d+ "
-                  r"\(([0-9.]+) %\).*?watchdog timeouts (\d+).*?command latency (p50 [^;]*)", text)
+                  r"\(([0-9.]+) %\).*?watchdog timeouts (\d+).*?own stalls \d+ \(([0-9.]+) ms\).*?"
+                  r"command latency (p50 [^;]*)", text)
     assert m, text
-    total, skipped, in_period, trips, latency = (int(m.group(1)), int(m.group(2)), float(m.group(3)),
-                                                 int(m.group(4)), m.group(5))
+    total, skipped, in_period, trips, stalled, latency = (int(m.group(1)), int(m.group(2)), float(m.group(3)),
+                                                          int(m.group(4)), float(m.group(5)) * 1e-3, m.group(6))
     assert total == round(REALTIME_DURATION / T) + 1
     s = bag_reader.signals_from_bag(bag, hold_commands=True)  # as hosm-analyze: every state counts
     assert np.all(np.isfinite(s["u_p"])) and np.all(np.abs(s["u_p"]) <= 10.0)
@@ -142,7 +143,8 @@ def test_realtime_runs_and_tracks(tmp_path, ros_env):
     print(figures)
     # The answered share needs a machine that let the controller run: one run beside the
     # load, with 99 overruns and 85 % in period, had 76 % answered.
-    require_held_loop(figures, skipped=skipped / total, in_period=in_period / 100, watchdog_trips=trips)
+    require_held_loop(figures, skipped=skipped / total, in_period=in_period / 100, watchdog_trips=trips,
+                      own_stalled=stalled)
     assert answered >= REALTIME_ANSWERED, figures + "\n" + text
     assert error < REALTIME_MAX_ERROR, figures + "\n" + text
 

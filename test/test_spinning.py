@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -30,7 +31,7 @@ from rcl_interfaces.srv import ListParameters  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
 
 from hosm_ros.nodes.spinning import (  # noqa: E402
-    FULL_TURN_PERIOD, SERVICE_PERIOD, SIGNAL_SHUTDOWN_TIMEOUT, HotSubscriptions)
+    FULL_TURN_PERIOD, SERVICE_PERIOD, SIGNAL_SHUTDOWN_TIMEOUT, SLOW_TURN, HotSubscriptions)
 from hosm_ros.paths import FASTDDS_PROFILE_VARIABLE, use_fastdds_profile  # noqa: E402
 
 WAIT_NS = 5_000_000  # ns, each spin_once's wait (nothing to wait on: the timeout ends it)
@@ -71,6 +72,32 @@ def test_a_due_timer_runs_without_an_executor_turn(context):
     assert len(ticks) == 5, f"{len(ticks)} timer callbacks in {elapsed:.1f} s"
     # a turn only for the periodic full one (none when the 5 periods took less than that)
     assert executor.turns <= int(elapsed / FULL_TURN_PERIOD)
+
+
+def test_a_slow_timer_in_the_loop_is_named_in_the_log(context, capfd):
+    """A due timer's callback that holds the loop's thread longer than SLOW_TURN is logged
+    with its name and how long it took; a quick one is not."""
+    node = rclpy.create_node("spinning_slow_timer", context=context, start_parameter_services=False)
+
+    def slow_report():
+        time.sleep(2 * SLOW_TURN)
+
+    def quick_report():
+        pass
+
+    node.create_timer(SERVICE_PERIOD, slow_report)
+    node.create_timer(SERVICE_PERIOD, quick_report)
+    hot = HotSubscriptions(node, [], CountingExecutor())
+    try:
+        time.sleep(SERVICE_PERIOD)
+        assert hot.run_due_timers() == 2
+    finally:
+        hot.destroy()
+        node.destroy_node()
+    err = capfd.readouterr().err
+    took = re.search(r"timer [\w.<>]*slow_report took ([\d.]+) ms in the loop's thread", err)
+    assert took and float(took.group(1)) >= 2 * SLOW_TURN * 1e3, err
+    assert "quick_report" not in err
 
 
 def test_a_service_request_gets_an_executor_turn(context):

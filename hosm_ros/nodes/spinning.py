@@ -63,6 +63,12 @@ FOREVER = -1  # rcl_wait timeout: block until something is ready
 # s: how long, after a signal, HotSubscriptions.destroy and run_node wait for rclpy's signal
 # thread to shut the context down (it does so right after triggering the guard conditions)
 SIGNAL_SHUTDOWN_TIMEOUT = 1.0
+# s: an in-loop turn (a due timer, the executor's turn) longer than this is logged, at most
+# every SLOW_TURN_LOG_PERIOD s: the loop waited that long. (Once-a-second stops of the
+# simulator, 9-54 ms, came in 3 benches of 6 on 2026-12-24, cause not found: this names the
+# callback if it is one of these.)
+SLOW_TURN = 0.005
+SLOW_TURN_LOG_PERIOD = 10.0
 
 
 class HotSubscriptions:
@@ -88,6 +94,7 @@ class HotSubscriptions:
         self._node = node
         self._serviced = self._full_turn = time.monotonic()
         self._peek: tuple[int, object] | None = None  # (services, wait set) of service_requested
+        self._slow_log = LoopLogger(node.get_logger(), SLOW_TURN_LOG_PERIOD)
         self._signalled = False  # the SIGINT guard condition has fired (see destroy)
 
     @property
@@ -141,6 +148,7 @@ class HotSubscriptions:
         if now - self._full_turn >= FULL_TURN_PERIOD or self.service_requested():
             self._full_turn = now
             self._executor.spin_once(timeout_sec=0.0)
+            self._slow("the executor's turn", now)
 
     def run_due_timers(self) -> int:
         """Run the callback of every timer of the node that is due (as the executor's
@@ -150,11 +158,19 @@ class HotSubscriptions:
             left = timer.time_until_next_call()
             if left is None or left > 0:
                 continue  # canceled, or not due
+            start = time.monotonic()
             with timer.handle:
                 timer.handle.call_timer()
             timer.callback()
+            self._slow(f"timer {getattr(timer.callback, '__qualname__', timer.callback)!s}", start)
             ran += 1
         return ran
+
+    def _slow(self, what: str, start: float) -> None:
+        """Log ``what`` (begun at ``start``, monotonic s) if it took over :data:`SLOW_TURN`."""
+        took = time.monotonic() - start
+        if took > SLOW_TURN:
+            self._slow_log.warn("slow turn", lambda: f"{what} took {took * 1e3:.1f} ms in the loop's thread")
 
     def service_requested(self) -> bool:
         """Whether a service of the node holds a request, looked at without the executor."""
