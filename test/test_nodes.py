@@ -347,28 +347,6 @@ def controller(graph):
     node.destroy_node()
 
 
-def test_controller_subscribes_once_it_is_active(graph):
-    """Its state and reference subscriptions come after autostart: the simulator (before
-    sample 0) and the reference (before its task) wait for them, so that they wait for a
-    controller that answers, not for one still checking its gain table."""
-    from hosm_ros.nodes.controller import Controller
-    from hosm_ros.nodes.managed import state_label
-
-    class Probe(Controller):
-        def create_subscription(self, msg_type, topic, *args, **kwargs):
-            seen.append((topic, state_label(self)))
-            return super().create_subscription(msg_type, topic, *args, **kwargs)
-
-    for autostart, state in ((True, "active"), (False, "unconfigured")):
-        seen = []
-        node = Probe(parameter_overrides=[Parameter("autostart", value=autostart)])
-        try:
-            assert [entry for entry in seen if entry[0] in ("actuator/state", "reference")] == [
-                ("actuator/state", state), ("reference", state)], seen
-        finally:
-            node.destroy_node()
-
-
 def _dds_threads() -> int:
     """Threads of this process that Fast DDS started (named ``dds.*``)."""
     tasks = Path("/proc/self/task")

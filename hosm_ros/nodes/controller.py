@@ -304,15 +304,16 @@ class Controller(LifecycleNode):
         # Other publishers on the command topic than this node: a second controller, a foreign node.
         self._command_pubs = PublisherCheck(self, self.resolve_topic_name(COMMAND_TOPIC), exclude_self=True)
         self.diagnostics = Diagnostics(self, "loop", self._report)
-        autostart(self, self._transitions)
-        # Endpoints last: once they are in the graph, the node is ready; with autostart,
-        # configured and active (the gain table's check takes a tenth of a second), so that
-        # what waits for them, the simulator before sample 0 and the reference before its
-        # task, waits for a controller that answers.
+        # Endpoints last: once they are in the graph, the node is ready. Before autostart: the
+        # reference's transient-local history arrives while it configures (0.3 s or more) and
+        # is taken before the first state (run). Made after autostart (91a57b8), they let a
+        # controller started into a running stream get its first state before that history:
+        # "no reference for this instant" (test_controller_faults, once in a full run).
         self.state_sub = self.create_subscription(ActuatorState, "actuator/state", self._on_state,
                                                   qos.STATE_LATEST)
         self.reference_sub = self.create_subscription(Reference, "reference", self._on_reference,
                                                       qos.REFERENCE)
+        autostart(self, self._transitions)
 
     def _warn(self, key: str, text) -> None:
         """A warning from the 1 kHz loop: at most one per LOG_PERIOD s and key, cheaply
@@ -579,9 +580,9 @@ class Controller(LifecycleNode):
         if not self.lockstep:
             apply_realtime(self, self.values)
         freeze_startup_objects()
-        # The references queued since the subscription was made (apply_realtime's mlockall;
-        # before 91a57b8 also configure and the gain table: up to the reference's
-        # transient-local history of qos.REFERENCE depth), before any state. When the first state was served first, it
+        # The references queued since the subscription was made (configure, the gain table,
+        # apply_realtime's mlockall: up to the reference's transient-local history of
+        # qos.REFERENCE depth), before any state. When the first state was served first, it
         # was answered without a reference, and taking them then held the loop 5-8 ms while
         # states flowed: on the hardware path, where the driver publishes before the
         # controller is up, the driver's watchdog tripped in 12 of 20 launches (2026-12-24,

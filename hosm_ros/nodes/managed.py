@@ -5,9 +5,9 @@ The controller and the hardware driver are ``rclpy.lifecycle.LifecycleNode``\\ s
 (the ros2_control model: commands flow only while ACTIVE). No lifecycle
 manager or ``ros2 lifecycle`` CLI is installed with the wheels, so by default
 the node configures and activates itself at start (:func:`autostart`: the
-controller in its constructor, before it subscribes, so that a node built
-in-process is ready to answer and its subscriptions in the graph mean an active
-controller; the driver at the start of ``run``, just before it serves commands);
+controller at the end of its constructor, so that a node built in-process is
+ready to answer; the driver at the start of ``run``, just before it serves
+commands);
 ``-p autostart:=false`` leaves it *unconfigured*, for a manager to drive through
 the standard ``~/change_state`` service (``lifecycle_msgs/srv/ChangeState``).
 

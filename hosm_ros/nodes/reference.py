@@ -40,10 +40,12 @@ Timing
         ``wait_for_subscribers``, the first sample not yet published once
         ``/reference`` has that many subscriptions (never before what was already
         published: what is published stays; while it waits, ``/diagnostics`` says so,
-        WARN: a subscriber that never comes holds the rest for good). The controller so has a reference, holding the start position, from
-        the simulator's first sample; and on the hardware path, where the driver
+        WARN: a subscriber that never comes holds the rest for good). The
+        controller so has a reference, holding the start position, from the
+        simulator's first sample; and on the hardware path, where the driver
         publishes states as soon as the board sends, the task does not start before
-        the controller has subscribed (it does once it is active): a controller
+        the controller has subscribed (as it begins to configure: the task's
+        ``rest_initial`` covers the rest of its start): a controller
         slow to start, on a busy machine, found the carriage already on its way
         (31-207 mm of error in 5 of 16 launches of ``driver:=hardware daq:=fake``,
         2026-12-24, before this rule; 0 of 4 beside two busy processes after it).
