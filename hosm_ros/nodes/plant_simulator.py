@@ -95,6 +95,7 @@ from collections import deque
 from hosm_ros_msgs.msg import ActuatorState, PlantTruth, ValveCommand
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.validate_node_name import validate_node_name
 from rosgraph_msgs.msg import Clock
 
 from hosm_ros import qos
@@ -212,10 +213,11 @@ def subscription_pairs(text: str, resolve) -> list[tuple[str, str]]:
     for entry in (e.strip() for e in text.split(",")) if text.strip() else ():
         words = entry.split()
         try:
-            if len(words) != 2 or not words[0].replace("_", "a").isalnum():
+            if len(words) != 2:
                 raise ValueError("not two words")
+            validate_node_name(words[0])
             topic = resolve(words[1])
-        except Exception as exc:  # rclpy's InvalidTopicNameException and the like
+        except Exception as exc:  # rclpy's InvalidNodeNameException, InvalidTopicNameException
             raise ParameterError("wait_for_subscriptions", f"entry {entry!r}: expected 'NODE TOPIC', a node name and "
                                                            f"a topic name, e.g. 'bag_recorder actuator/command' "
                                                            f"({exc})") from None

@@ -146,9 +146,9 @@ class HotSubscriptions:
         if self.run_due_timers():
             return
         if now - self._full_turn >= FULL_TURN_PERIOD or self.service_requested():
-            self._full_turn = now
+            self._full_turn = start = time.monotonic()
             self._executor.spin_once(timeout_sec=0.0)
-            self._slow("the executor's turn", now)
+            self._slow("the executor's turn", start)
 
     def run_due_timers(self) -> int:
         """Run the callback of every timer of the node that is due (as the executor's
