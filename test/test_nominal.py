@@ -56,3 +56,24 @@ def test_model_ignores_table1_multipliers():
     a = fit_nominal_model(PlantParams())
     b = fit_nominal_model(PlantParams(psi_factor=1.15, mass_factor=0.5))
     assert a.phi_coeffs == b.phi_coeffs and a.mass == b.mass == 32.0
+
+
+def test_fit_is_the_least_squares_fit_of_the_law_point_by_point():
+    # fit_nominal_model builds its grid from the orifices' unit-conductance flows (an outer
+    # product); a second implementation here fits the same grid from valve_flow called at
+    # each of its 48k points, the affine form (2) by the definitions of its docstring.
+    from hosm_ros.core.nominal import FIT_PRESSURES, FIT_VOLTAGES, POLY_DEGREE, PRESSURE_SCALE
+
+    params = PlantParams(leak=0.02, critical_ratio=0.4)  # off the defaults: both terms matter
+    model = fit_nominal_model(params)
+    pressures = np.linspace(params.p_exhaust, params.p_supply, FIT_PRESSURES)
+    x = pressures / PRESSURE_SCALE
+    u = np.linspace(params.u_max / FIT_VOLTAGES, params.u_max, FIT_VOLTAGES)
+    phi = np.array([valve_flow(params, 0.0, p)[0] for p in pressures])
+    slopes = []
+    for sign in (1.0, -1.0):
+        dq = np.array([[valve_flow(params, sign * v, p)[0] for v in u] for p in pressures]) - phi[:, None]
+        slopes.append(dq @ (sign * u) / (u @ u))  # least-squares slope through the origin
+    for got, want in ((model.phi_coeffs, phi), (model.psi_pos_coeffs, slopes[0]),
+                      (model.psi_neg_coeffs, slopes[1])):
+        np.testing.assert_allclose(got, np.polyfit(x, want, POLY_DEGREE), rtol=1e-9, atol=0.0)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ParameterError
-from .plant import ChamberVolumes, PlantParams, valve_flow
+from .plant import ChamberVolumes, PlantParams, orifice_flow, valve_conductances
 
 __all__ = ["NominalModel", "FitReport", "fit_nominal_model"]
 
@@ -105,7 +105,15 @@ def fit_nominal_model(params: PlantParams | None = None) -> NominalModel:
     pressures = np.linspace(params.p_exhaust, params.p_supply, FIT_PRESSURES)
     u_pos = np.linspace(params.u_max / FIT_VOLTAGES, params.u_max, FIT_VOLTAGES)
     voltages = np.concatenate([-u_pos[::-1], [0.0], u_pos])
-    q = np.array([[valve_flow(params, u, p)[0] for u in voltages] for p in pressures])
+    # The flow law (valve_flow) on the grid: each orifice's flow is its conductance times
+    # the flow of a unit conductance (orifice_flow), so q(u, p) = c_s(u) f_in(p) - c_e(u)
+    # f_out(p), an outer product of 201 + 241 evaluations instead of 48k (the controller's
+    # start-up: 0.16 s of CPU; test_nominal checks it against valve_flow point by point).
+    b, T = params.critical_ratio, params.T
+    f_in = np.array([orifice_flow(1.0, params.p_supply, p, b, T) for p in pressures])
+    f_out = np.array([orifice_flow(1.0, p, params.p_exhaust, b, T) for p in pressures])
+    c_s, c_e = np.array([valve_conductances(params, u) for u in voltages]).T
+    q = np.outer(f_in, c_s) - np.outer(f_out, c_e)
     i0 = FIT_VOLTAGES
     phi = q[:, i0]
     dq = q - phi[:, None]

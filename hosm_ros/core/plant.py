@@ -38,6 +38,7 @@ __all__ = [
     "Truth",
     "Plant",
     "orifice_flow",
+    "valve_conductances",
     "valve_flow",
     "TABLE1",
     "BENCH_RANGES",
@@ -290,12 +291,19 @@ def orifice_flow(conductance: float, p_up: float, p_down: float, critical_ratio:
     return conductance * RHO_0 * p_up * math.sqrt(T_0 / T) * phi
 
 
+def valve_conductances(params: PlantParams, u: float) -> tuple[float, float]:
+    """m^3/(s Pa), the conductances of one three-way valve's supply and exhaust orifices at
+    voltage ``u``: ``C_max (max(o, 0) + leak)`` and ``C_max (max(-o, 0) + leak)``, the opening
+    ``o = u / u_max`` clamped to [-1, 1]."""
+    opening = min(max(u / params.u_max, -1.0), 1.0)
+    return (params.conductance * (max(opening, 0.0) + params.leak),
+            params.conductance * (max(-opening, 0.0) + params.leak))
+
+
 def valve_flow(params: PlantParams, u: float, p: float) -> tuple[float, float]:
     """Mass flow of one three-way valve into its chamber, kg/s, and its supply draw.
 
-    Opening proportional to the voltage: the supply orifice has conductance
-    ``C_max (max(u/u_max, 0) + leak)``, the exhaust orifice
-    ``C_max (max(-u/u_max, 0) + leak)``.
+    Opening proportional to the voltage: the orifices of :func:`valve_conductances`.
 
     Returns
     -------
@@ -306,9 +314,7 @@ def valve_flow(params: PlantParams, u: float, p: float) -> tuple[float, float]:
         kg/s, flow drawn from the supply (>= 0 unless the chamber is above
         supply pressure).
     """
-    opening = min(max(u / params.u_max, -1.0), 1.0)
-    c_s = params.conductance * (max(opening, 0.0) + params.leak)
-    c_e = params.conductance * (max(-opening, 0.0) + params.leak)
+    c_s, c_e = valve_conductances(params, u)
     q_in = orifice_flow(c_s, params.p_supply, p, params.critical_ratio, params.T)
     q_out = orifice_flow(c_e, p, params.p_exhaust, params.critical_ratio, params.T)
     return q_in - q_out, q_in
