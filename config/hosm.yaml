@@ -28,6 +28,7 @@ plant_simulator:
     realtime_priority: 0        # realtime: SCHED_FIFO priority of all its threads (1 .. 98); 0 = normal scheduling
     cpu_affinity: ""            # realtime: CPUs its threads may run on ('1', '0,2', '0-3'); "" = any
     lock_memory: false          # realtime: mlockall its memory
+    nice: 0                     # realtime: niceness with realtime_priority 0 (-20 .. 19)
     spin_time: 0.00015          # s, realtime: spin on the CPU this long before each sample instant (0 .. 0.1); 0 = sleep to it
     progress_period: 1.0        # s (wall) between progress log lines; 0 = none
     mass_factor: 1.0            # moving mass / 32 kg (Table 1: 17-47 kg); 0.01 .. 100
@@ -68,6 +69,7 @@ controller:
     realtime_priority: 0        # SCHED_FIFO priority of all its threads off sim time (1 .. 98); 0 = normal scheduling
     cpu_affinity: ""            # off sim time: CPUs its threads may run on ('1', '0,2', '0-3'); "" = any
     lock_memory: false          # off sim time: mlockall its memory
+    nice: 0                     # off sim time: niceness with realtime_priority 0 (-20 .. 19)
     force_table: false          # accept a table the sampled loop cannot hold (warning, no exit)
     state_timeout: 0.005        # s, state watchdog, real time only: safe command after this silence (2 T .. 1); run-time settable
     position_margin: 0.01       # m, a state's position may exceed the stroke -0.25 .. 0.25 m by this (0 .. 0.1); run-time settable
@@ -95,6 +97,7 @@ reference:
     realtime_priority: 0        # real time: SCHED_FIFO priority of all its threads (1 .. 98); 0 = normal scheduling
     cpu_affinity: ""            # real time: CPUs its threads may run on ('1', '0,2', '0-3'); "" = any
     lock_memory: false          # real time: mlockall its memory
+    nice: 0                     # real time: niceness with realtime_priority 0 (-20 .. 19)
 
 bag_recorder:
   ros__parameters:
@@ -109,6 +112,7 @@ bag_recorder:
     realtime_priority: 0        # off sim time: SCHED_FIFO priority of all its threads (1 .. 98); 0 = normal scheduling
     cpu_affinity: ""            # off sim time: CPUs its threads may run on ('1', '0,2', '0-3'); "" = any
     lock_memory: false          # off sim time: mlockall its memory
+    nice: 0                     # off sim time: niceness with realtime_priority 0 (-20 .. 19)
 
 hardware_driver:              # instead of plant_simulator, on a bench (docs/hardware-contract.md)
   ros__parameters:
@@ -123,4 +127,5 @@ hardware_driver:              # instead of plant_simulator, on a bench (docs/har
     realtime_priority: 0        # SCHED_FIFO priority of all its threads (1 .. 98); 0 = normal scheduling
     cpu_affinity: ""            # CPUs its threads may run on ('1', '0,2', '0-3'); "" = any
     lock_memory: false          # mlockall its memory
+    nice: 0                     # niceness with realtime_priority 0 (-20 .. 19)
     autostart: true             # configure + activate at start; false: unconfigured until ~/change_state

@@ -183,7 +183,7 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     reference_args = ['-p', 'rest_initial:=1.0', '-p', 'rest_middle:=60.0']
     try:
         procs.append(recorder := Proc('recorder', [str(BIN / 'bag_recorder'), '--ros-args', '-p',
-                                                   f'path:={bag}'], tmp_path, env, priority=RT_RECORDER))
+                                                   f'path:={bag}', *RT_RECORDER], tmp_path, env))
         procs.append(controller := Proc('controller', [str(BIN / 'controller'), '--ros-args', *RT_NODE],
                                         tmp_path, env))
         procs.append(Proc('reference', [str(BIN / 'reference'), '--ros-args', *reference_args, *RT_REFERENCE],
@@ -333,7 +333,7 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     reference_args = ['-p', 'rest_initial:=1.0', '-p', 'rest_middle:=60.0']
     try:
         procs.append(recorder := Proc('recorder', [str(BIN / 'bag_recorder'), '--ros-args', '-p',
-                                                   f'path:={bag}'], tmp_path, env, priority=RT_RECORDER))
+                                                   f'path:={bag}', *RT_RECORDER], tmp_path, env))
         procs.append(controller := Proc('controller', [str(BIN / 'controller'), '--ros-args', *RT_NODE],
                                         tmp_path, env))
         procs.append(Proc('reference', [str(BIN / 'reference'), '--ros-args', *reference_args, *RT_REFERENCE],

@@ -119,6 +119,30 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     assert (settings["gain_table"]["t_F_s"], settings["gain_table"]["epsilon_s"]) == (table.t_F, table.epsilon)
 
 
+@pytest.mark.parametrize("delay", [0, 2])
+def test_lockstep_equals_offline_with_another_delay(delay, tmp_path, ros_env):
+    # With a delay of at least one period (the bench preset's 1, above) the simulator
+    # integrates the next period while the controller computes its answer; with 0 it waits
+    # for the answer first; with 2 two answers are queued. Either way the same steps and
+    # noise draws in the same order: hosm-sim's run, bit for bit (its first 2 s: the rest
+    # and the first move).
+    params = yaml.safe_load(config_file("hosm.yaml").read_text())
+    params["plant_simulator"]["ros__parameters"]["delay"] = delay
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(yaml.safe_dump(params))
+    bag, text = _bringup(tmp_path, ros_env, "--timing", "lockstep", "--seed", str(SEED), "--duration", "2.0",
+                         "--params", str(params_file), timeout=LOCKSTEP_TIMEOUT)
+    result = simulate(plant_preset("bench", seed=SEED, delay=delay), ControllerParams(),
+                      load_gain_table(config_file("gains_default.csv")), Trajectory(TrajectoryParams()))
+    s = bag_reader.signals_from_bag(bag)
+    n = len(s["sample"])
+    assert n == round(2.0 / T) + 1, text
+    assert np.array_equal(s["sample"], np.arange(n))
+    assert np.any(np.abs(s["velocity_ref"]) > 0.1)  # the carriage moved
+    for key in ("position", "velocity", "pressure_p", "pressure_n", "u_p", "u_n", "surface", "true_pressure_n"):
+        assert np.array_equal(s[key], result.signals[key][:n]), key
+
+
 def test_realtime_runs_and_tracks(tmp_path, ros_env):
     with MachineLoad() as load:
         bag, text = _bringup(tmp_path, ros_env, "--mode", "siso", "--timing", "realtime", "--duration",

@@ -449,7 +449,7 @@ PLANT_DURATION = 4.5  # s of plant time: the task ends 4.35 s after the referenc
 RT_PRIORITY = int(os.environ.get('HOSM_TEST_RT_PRIORITY', '40'))
 RT_NODE = ['-p', f'realtime_priority:={RT_PRIORITY}']
 RT_REFERENCE = ['-p', f'realtime_priority:={RT_PRIORITY - 10}'] if RT_PRIORITY > 10 else []
-RT_RECORDER = RT_PRIORITY - 20 if RT_PRIORITY > 20 else 0  # set on the process (no such parameter)
+RT_RECORDER = ['-p', f'realtime_priority:={RT_PRIORITY - 20}'] if RT_PRIORITY > 20 else []
 RECORDER_READY = [r'/actuator/command: recording', r'/controller/status: recording', r'/reference: recording']
 
 
@@ -477,8 +477,7 @@ def _simulator_run(tmp, env):
     procs = []
     try:
         procs.append(recorder := Proc('sim_recorder', [str(BIN / 'bag_recorder'), '--ros-args', '-p',
-                                                       f'path:={bag}'], tmp, env,
-                                   priority=RT_RECORDER))
+                                                       f'path:={bag}', *RT_RECORDER], tmp, env))
         procs.append(controller := Proc('sim_controller', [str(BIN / 'controller'), '--ros-args', *RT_NODE],
                                         tmp, env))
         procs.append(Proc('sim_reference', [str(BIN / 'reference'), '--ros-args', *REFERENCE_ARGS, *RT_REFERENCE],
@@ -505,8 +504,7 @@ def _driver_run(tmp, env):
     procs = []
     try:
         procs.append(recorder := Proc('drv_recorder', [str(BIN / 'bag_recorder'), '--ros-args', '-p',
-                                                       f'path:={bag}'], tmp, env,
-                                   priority=RT_RECORDER))
+                                                       f'path:={bag}', *RT_RECORDER], tmp, env))
         procs.append(controller := Proc('drv_controller', [str(BIN / 'controller'), '--ros-args', *RT_NODE],
                                         tmp, env))
         procs.append(driver := Proc('hardware_driver', driver_args(daq_port, local_port, *RT_NODE), tmp, env))

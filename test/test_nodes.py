@@ -206,6 +206,7 @@ BAD = [
     ("reference", "p_center:=9e5", "p_center"),
     ("reference", "sampling_period:=0.0", "sampling_period"),
     ("reference", "lookahead:=1.0", "lookahead"),  # more than the /reference queue holds
+    ("reference", "nice:=-21", "nice"),  # below Linux's -20
 ]
 
 

@@ -49,6 +49,7 @@ import yaml
 pytest.importorskip("rclpy")
 
 from hosm_ros.bag import BagWriter, read_bag, read_metadata, sample_from_cdr  # noqa: E402
+from hosm_ros.bringup import loop_subscriptions  # noqa: E402
 from hosm_ros.core.control import PAPER_LAW, ControllerParams, SlidingModeController  # noqa: E402
 from hosm_ros.core.gains import load_gain_table  # noqa: E402
 from hosm_ros.core.nominal import fit_nominal_model  # noqa: E402
@@ -639,6 +640,8 @@ def _check_lockstep(env, tmp_path: Path, sim_metrics: dict) -> None:
     done, bags = _launch(env, cwd, "timing:=lockstep")
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     assert len(bags) == 1, done.stdout[-4000:]
+    # The simulator waited for the subscriptions hosm-bringup names (its parameters line).
+    assert f"wait_for_subscriptions='{loop_subscriptions(True)}'" in done.stdout + done.stderr, done.stdout[-4000:]
     analyzed = _analyze(env, bags[0])
     keys = [k for k in sim_metrics if k != "settings"]
     different = {k: (analyzed.get(k), sim_metrics[k]) for k in keys if not same_metric(analyzed.get(k), sim_metrics[k])}

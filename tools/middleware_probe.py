@@ -16,6 +16,22 @@ alpha`` called one after the other during the run: each call is a new process, a
 DDS participant joining the graph (it needs ``ros2`` in the venv: ``make test`` installs
 it from ../shared/ros2-tools).
 
+``rtlimit``: interleaved real-time runs alone, beside a process that spins at SCHED_FIFO
+10 (below every node of the graph) pinned to the last CPU, and beside the same spinner at
+normal priority. The kernel gives the SCHED_FIFO threads of a CPU at most
+``sched_rt_runtime_us`` of each ``sched_rt_period_us`` (950 ms of 1 s by default); once
+they have used it, none of them runs on that CPU until the period ends: the loop's
+threads there stop for up to 50 ms, once a second, whichever real-time thread used the
+budget (docs/realtime.md, "The kernel's real-time limit").
+
+``recorder``: interleaved real-time runs with a bag, the recorder as
+``config/realtime.yaml`` has it (SCHED_FIFO 20) and at niceness -10 (``realtime_priority``
+0, ``nice`` -10: no real-time thread), optionally beside busy processes (``--busy``). Where the kernel's scheduler statistics are readable
+(``/sys/kernel/debug/sched/debug``: debugfs mounted, root), a thread at SCHED_FIFO 60
+reads every CPU's real-time time in the current period (``rt_rq .rt_time``) every 20 ms,
+and each run prints the busiest CPU's most, against the budget (that thread's own reads,
+about 0.8 ms each, count in it too, the same in both cases).
+
 Printed per run and per case: answered in period, the command latency p99 and max (the
 simulator's count), the states the controller missed, the driver-side watchdog trips,
 the simulator's own stalls, and the host's stolen CPU meanwhile.
@@ -24,6 +40,8 @@ Run with the venv's interpreter, on a machine with nothing else running::
 
     .venv/bin/python tools/middleware_probe.py heartbeat [--rounds 3] [--duration 6.05]
     .venv/bin/python tools/middleware_probe.py joiners [--rounds 2] [--duration 20]
+    .venv/bin/python tools/middleware_probe.py rtlimit [--rounds 2] [--duration 6.05]
+    .venv/bin/python tools/middleware_probe.py recorder [--rounds 3] [--duration 6.05] [--busy 2]
 """
 
 import argparse
@@ -37,6 +55,11 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import yaml
+
+from hosm_ros.bench import BusyProcesses
+from hosm_ros.scheduling import rt_limit_text
+
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.prefix) / "bin"
 PROFILE = REPO / "config" / "fastdds.xml"
@@ -48,6 +71,8 @@ CALL_TIMEOUT = 20.0  # s, one ros2 param get (it can wait forever on a dropped r
 SIM = re.compile(r"\[plant_simulator\].*summary: .*?answered in period \d+ \(([0-9.]+) %\).*?"
                  r"watchdog timeouts (\d+).*?own stalls (\d+) \(([0-9.]+) ms\).*?"
                  r"command latency p50 [0-9.]+ / p99 ([0-9.]+) / max ([0-9.]+)")
+SPINNER_PRIORITY = 10  # SCHED_FIFO priority of rtlimit's spinner: below the recorder's 20 (config/realtime.yaml)
+RECORDED = re.compile(r"\[bag_recorder\].*/actuator/state: (\d+) messages")
 CONTROLLER = re.compile(r"\[controller\].*summary: .*?missed state samples (\d+)")
 
 
@@ -91,8 +116,60 @@ def join_repeatedly(env: dict, until: float, calls: list) -> None:
             calls.append(False)
 
 
-def run(profile: Path, duration: float, log: Path, join: bool = False) -> dict:
-    """One real-time run of the graph on ``profile`` (with ``join``: beside ros2 CLI calls): its figures."""
+SCHED_DEBUG = Path("/sys/kernel/debug/sched/debug")
+RT_TIME = re.compile(r"rt_rq\[(\d+)\]:/\n.*?\.rt_time\s+:\s+([\d.]+)", re.S)
+RT_SAMPLE_PERIOD = 0.02  # s between two reads of SCHED_DEBUG
+
+
+class RtTimeSampler:
+    """Between ``with`` entry and exit, the most real-time time (ms) any CPU had spent in one
+    period (:data:`SCHED_DEBUG`'s ``rt_time``), read every :data:`RT_SAMPLE_PERIOD` s by a
+    thread at SCHED_FIFO 60 (``most`` None where the file is not readable)."""
+
+    def __init__(self):
+        self.most: float | None = None
+        self._stop = threading.Event()
+        self._thread = None
+
+    def __enter__(self) -> "RtTimeSampler":
+        try:
+            SCHED_DEBUG.read_text()
+        except OSError:
+            return self
+        self.most = 0.0
+        self._thread = threading.Thread(target=self._sample)
+        self._thread.start()
+        return self
+
+    def _sample(self) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))  # this thread alone (Linux)
+        except OSError:
+            pass  # read at normal priority: a saturated CPU delays the reads, not the figure
+        while not self._stop.wait(RT_SAMPLE_PERIOD):
+            times = [float(t) for _, t in RT_TIME.findall(SCHED_DEBUG.read_text())]
+            self.most = max([self.most, *times])
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+
+
+def start_spinner(fifo: bool) -> subprocess.Popen:
+    """A process that spins on the last CPU, at SCHED_FIFO :data:`SPINNER_PRIORITY` if ``fifo``."""
+    cpu = max(os.sched_getaffinity(0))
+    policy = f"os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param({SPINNER_PRIORITY}))\n" if fifo else ""
+    return subprocess.Popen([sys.executable, "-c", f"import os\nos.sched_setaffinity(0, {{{cpu}}})\n{policy}"
+                                                   "while True:\n    pass"], stdin=subprocess.DEVNULL)
+
+
+def run(profile: Path, duration: float, log: Path, join: bool = False, spinner: str | None = None,
+        overlay: Path | None = None, busy: int = 0) -> dict:
+    """One real-time run of the graph on ``profile`` (with ``join``: beside ros2 CLI calls; with
+    ``spinner`` "fifo" or "normal": beside :func:`start_spinner`; with ``overlay``: with a bag,
+    on that real-time overlay; beside ``busy`` busy processes at normal priority, as ``make
+    bench``'s loaded runs): its figures."""
     env = environment(profile)
     stolen = stolen_jiffies()
     calls: list[bool] = []
@@ -100,16 +177,29 @@ def run(profile: Path, duration: float, log: Path, join: bool = False) -> dict:
     if join:
         joiner = threading.Thread(target=join_repeatedly, args=(env, time.monotonic() + duration, calls))
         joiner.start()
-    proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "realtime", "--duration", f"{duration:g}",
-                           "--no-bag", "--log", str(log)],
-                          env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300 + duration)
+    spin = start_spinner(spinner == "fifo") if spinner else None
+    bag = log.with_suffix(".mcap")
+    recording = ["--bag", str(bag), "--realtime", str(overlay)] if overlay else ["--no-bag"]
+    bag.unlink(missing_ok=True)
+    try:
+        with RtTimeSampler() as rt, BusyProcesses(busy):
+            proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "realtime", "--duration",
+                                   f"{duration:g}", *recording, "--log", str(log)],
+                                  env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                                  timeout=300 + duration)
+    finally:
+        if spin is not None:
+            spin.kill()
+            spin.wait()
     if joiner is not None:
         joiner.join()
     text = proc.stderr + (log.read_text() if log.exists() else "")
     sim, ctl = SIM.search(text), CONTROLLER.search(text)
     if proc.returncode != 0 or not sim or not ctl:
         sys.exit(f"middleware_probe: hosm-bringup failed (exit {proc.returncode}):\n{text[-3000:]}")
-    return {"in_period": float(sim.group(1)), "trips": int(sim.group(2)), "stalls": int(sim.group(3)),
+    kept = RECORDED.search(text)
+    return {"rt_most": rt.most, "kept": f"{kept.group(1)} states recorded" if kept else "-",
+            "in_period": float(sim.group(1)), "trips": int(sim.group(2)), "stalls": int(sim.group(3)),
             "stalled_ms": float(sim.group(4)), "p99": float(sim.group(5)), "max": float(sim.group(6)),
             "missed": int(ctl.group(1)), "stolen": stolen_jiffies() - stolen,
             "calls": f"{sum(calls)} of {len(calls)} answered" if join else "-"}
@@ -133,7 +223,9 @@ def compare(cases: dict, rounds: int) -> None:
                 print(f"round {k + 1}, {name}: {r['in_period']:.2f} % in period, command latency p99 "
                       f"{r['p99']:.3f} / max {r['max']:.1f} ms, controller missed {r['missed']} states, "
                       f"{r['trips']} watchdog trips, simulator stalls {r['stalls']} ({r['stalled_ms']:.0f} ms), "
-                      f"ros2 calls: {r['calls']}, {r['stolen']} jiffies stolen", flush=True)
+                      f"ros2 calls: {r['calls']}, {r['kept']}, busiest CPU's real-time time "
+                      f"{'n/a' if r['rt_most'] is None else format(r['rt_most'], '.0f') + ' ms'} of a period, "
+                      f"{r['stolen']} jiffies stolen", flush=True)
     print("\n| case | runs | answered in period | command latency p99 | max | controller missed states "
           "| watchdog trips |\n|---|---|---|---|---|---|---|")
     for name, rs in results.items():
@@ -150,8 +242,35 @@ def main(argv=None) -> int:
     jo = sub.add_parser("joiners", help="the graph alone against the graph beside ros2 param get calls")
     jo.add_argument("--rounds", type=int, default=2, help="runs per case (default 2)")
     jo.add_argument("--duration", type=float, default=20.0, help="s of each run (default 20)")
+    rl = sub.add_parser("rtlimit", help="the graph alone against the graph beside a spinner at SCHED_FIFO "
+                                        f"{SPINNER_PRIORITY} and at normal priority, pinned to the last CPU")
+    rl.add_argument("--rounds", type=int, default=2, help="runs per case (default 2)")
+    rl.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
+    rc = sub.add_parser("recorder", help="the recorder at SCHED_FIFO 20 (shipped) against niceness -10, with a bag")
+    rc.add_argument("--rounds", type=int, default=3, help="runs per case (default 3)")
+    rc.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
+    rc.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
+                                                        "(default 0; make bench's loaded runs: 2)")
     a = ap.parse_args(argv)
-    if a.what == "heartbeat":
+    if a.what == "recorder":
+        print(rt_limit_text(), flush=True)
+        shipped = REPO / "config" / "realtime.yaml"
+        with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
+            nice = Path(tmp) / "recorder-nice.yaml"
+            overlay = yaml.safe_load(shipped.read_text())
+            overlay["bag_recorder"]["ros__parameters"].update(realtime_priority=0, nice=-10)
+            nice.write_text(yaml.safe_dump(overlay))
+            common = {"profile": PROFILE, "duration": a.duration, "busy": a.busy}
+            compare({"recorder at SCHED_FIFO 20 (shipped)": {**common, "overlay": shipped},
+                     "recorder at niceness -10": {**common, "overlay": nice}}, a.rounds)
+    elif a.what == "rtlimit":
+        print(rt_limit_text(), flush=True)
+        compare({"alone": {"profile": PROFILE, "duration": a.duration},
+                 f"beside a spinner at SCHED_FIFO {SPINNER_PRIORITY}": {"profile": PROFILE, "duration": a.duration,
+                                                                        "spinner": "fifo"},
+                 "beside a spinner at normal priority": {"profile": PROFILE, "duration": a.duration,
+                                                         "spinner": "normal"}}, a.rounds)
+    elif a.what == "heartbeat":
         with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
             slow = profile_with_heartbeat(*FASTDDS_DEFAULT_HEARTBEAT, Path(tmp) / "3s.xml")
             compare({"heartbeat 3 s (Fast DDS)": {"profile": slow, "duration": a.duration},

@@ -46,7 +46,7 @@ from rclpy.subscription import Subscription
 from hosm_ros.diagnostics import percentile
 from hosm_ros.paths import use_fastdds_profile
 from hosm_ros.ros_params import ParamSpec
-from hosm_ros.scheduling import parse_cpu_list, set_realtime
+from hosm_ros.scheduling import parse_cpu_list, rt_limit_text, set_realtime
 
 __all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
            "await_shutdown",
@@ -273,6 +273,9 @@ REALTIME_SPECS = [
     ParamSpec("lock_memory", bool, False, "", "real time: lock the node's memory, present and future, "
               "in RAM (mlockall; needs root, CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK)",
               read_only=True),
+    ParamSpec("nice", int, 0, "", "real time, with realtime_priority 0: the niceness of every thread of "
+              "the node (-20 .. 19; below 0 needs root or CAP_SYS_NICE): above normal work without "
+              "spending the kernel's real-time budget", min=-20, max=19, read_only=True),
 ]
 class LoopLogger:
     """Log from a 1 kHz loop: at most once per ``period`` s per key, and cheaply.
@@ -333,20 +336,28 @@ def apply_realtime(node, values: dict) -> None:
     Raises
     ------
     ParameterError
-        ``cpu_affinity`` unreadable or naming a CPU the process may not use.
+        ``cpu_affinity`` unreadable or naming a CPU the process may not use; ``nice``
+        set beside a ``realtime_priority`` (SCHED_FIFO has no niceness).
     """
-    priority, lock = values["realtime_priority"], values["lock_memory"]
+    from hosm_ros.core.errors import ParameterError
+
+    priority, lock, nice = values["realtime_priority"], values["lock_memory"], values["nice"]
     cpus = parse_cpu_list(values["cpu_affinity"])
-    if not (priority or cpus or lock):
+    if priority and nice:
+        raise ParameterError("nice", f"{nice} beside realtime_priority {priority}: SCHED_FIFO threads have no "
+                                     "niceness; set one of the two")
+    if not (priority or cpus or lock or nice):
         return
-    problems = set_realtime(priority, cpus, lock)
+    problems = set_realtime(priority, cpus, lock, nice)
     done = [what for what, on in ((f"SCHED_FIFO priority {priority}", priority),
+                                  (f"niceness {nice}", nice),
                                   (f"CPU(s) {','.join(map(str, sorted(cpus)))}", cpus),
                                   ("memory locked", lock)) if on]
     log = node.get_logger()
     for problem in problems:
         log.warn(problem)
-    log.info(f"real time: {', '.join(done)}" + (" (not all applied)" if problems else ""))
+    log.info(f"real time: {', '.join(done)}" + (" (not all applied)" if problems else "")
+             + (f"; {rt_limit_text()}" if priority else ""))
 
 
 _SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
