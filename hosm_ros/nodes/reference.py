@@ -241,6 +241,11 @@ class ReferenceNode(Node):
         self.get_logger().info(f"{head}the task starts at reference sample {self.delay}, "
                                f"{(self.delay - k_from) * self.period:.3f} s after {what}{late}")
 
+    @property
+    def _task_waits(self) -> bool:
+        """Real time: the loop runs (a state came), and the task waits for the subscribers."""
+        return self._k_zero is not None and self.delay is None
+
     def _publish_due(self) -> None:
         if self._start_ns is None:
             # Until every subscription is there, publish nothing: a subscription matched
@@ -250,7 +255,7 @@ class ReferenceNode(Node):
             if count < self._wait_for:
                 return
             self._start_now(f"{count} subscription(s) on /reference")
-        if self._k_zero is not None and self.delay is None:
+        if self._task_waits:
             count = self.reference_pub.get_subscription_count()
             if count >= self._wait_for:  # from the first sample they can still get in time
                 self._begin_task(max(self._k_zero, self._next), f"{count} subscription(s) on /reference: ",
@@ -267,14 +272,13 @@ class ReferenceNode(Node):
         if self._next > 0 and not self.lockstep and self._start_ns is not None:
             ahead_ms = ((self._start_ns + (self._next - 1) * self.period_ns) - time.time_ns()) * 1e-6
         task = ("waiting for subscribers on /reference" if self._start_ns is None
-                else "the loop runs; the task waits for subscribers on /reference" if self._k_zero is not None
-                and self.delay is None
+                else "the loop runs; the task waits for subscribers on /reference" if self._task_waits
                 else "waiting for the first state sample" if self.delay is None
                 else f"task from reference sample {self.delay}")
         values = {"samples_published": self._next, "rate_hz": self._window.rate(d["published"]),
                   "lookahead_ms": self.lookahead_ns * 1e-6, "ahead_ms": ahead_ms,
                   "task_duration_s": self.trajectory.duration, "task": task}
-        if self._k_zero is not None and self.delay is None:  # no end unless they come: say so
+        if self._task_waits:  # no end unless they come: say so
             return Report(WARN, f"the loop runs, and the task waits for {self._wait_for} subscription(s) on "
                                 f"/reference ({self.reference_pub.get_subscription_count()} so far)", values)
         if not self.lockstep and self._start_ns is not None and ahead_ms < LATE_AHEAD * 1e3:
