@@ -108,24 +108,34 @@ def set_realtime(priority: int, cpus: set[int] | None = None, lock_memory: bool 
             problems.append(f"cannot lock the memory (mlockall): {os.strerror(ctypes.get_errno())}")
     tids = [int(tid) for tid in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
     if cpus:
-        try:
-            for tid in tids:
-                os.sched_setaffinity(tid, cpus)
-        except OSError as exc:
-            problems.append(f"cannot pin to CPU(s) {sorted(cpus)}: {exc}")
+        problem = _each_thread(tids, lambda tid: os.sched_setaffinity(tid, cpus))
+        if problem:
+            problems.append(f"cannot pin to CPU(s) {sorted(cpus)}: {problem}")
     if priority > 0:
         if not hasattr(os, "sched_setscheduler"):
             problems.append("SCHED_FIFO is not available on this system")
         else:
-            try:
-                for tid in tids:
-                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-            except OSError as exc:
-                problems.append(f"cannot set SCHED_FIFO priority {priority}: {exc}; running with normal scheduling")
+            problem = _each_thread(tids, lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO,
+                                                                            os.sched_param(priority)))
+            if problem:
+                problems.append(f"cannot set SCHED_FIFO priority {priority}: {problem}; running with normal "
+                                "scheduling")
     elif nice:
-        try:
-            for tid in tids:
-                os.setpriority(os.PRIO_PROCESS, tid, nice)
-        except OSError as exc:
-            problems.append(f"cannot set niceness {nice}: {exc}; running at niceness {os.getpriority(os.PRIO_PROCESS, 0)}")
+        problem = _each_thread(tids, lambda tid: os.setpriority(os.PRIO_PROCESS, tid, nice))
+        if problem:
+            problems.append(f"cannot set niceness {nice}: {problem}; running at niceness "
+                            f"{os.getpriority(os.PRIO_PROCESS, 0)}")
     return problems
+
+
+def _each_thread(tids: list[int], apply) -> OSError | None:
+    """``apply(tid)`` for each of ``tids``; the first error (None: all done). A thread that
+    ended since it was listed (``ProcessLookupError``) is skipped, not a failure."""
+    for tid in tids:
+        try:
+            apply(tid)
+        except ProcessLookupError:
+            continue
+        except OSError as exc:
+            return exc
+    return None

@@ -146,7 +146,11 @@ def test_sensor_round_trip_volts_si_volts(channel, fraction):
     q = channel.quantize(volts)
     assert channel.v_min <= q <= channel.v_max
     if channel.adc_bits:
-        assert abs(q - volts) <= channel.quantum * (1 + 1e-9)
+        # At most a step (at v_max: the top code is v_max - quantum), and the rounding of
+        # v_min + code * quantum, a few ulps of the range's ends (a 22-bit step is 1e-6 V:
+        # 1e-9 of it is below the 1.8e-15 V ulp of 8.4 V; hypothesis found it, 2026-12-24).
+        rounding = 4 * math.ulp(max(abs(channel.v_min), abs(channel.v_max)))
+        assert abs(q - volts) <= channel.quantum * (1 + 1e-9) + rounding
 
 
 @settings(max_examples=200, deadline=None)
@@ -333,9 +337,7 @@ def test_backend_is_chosen_by_name():
 class Proc:
     """A process in its own session, output to a log file; stopped with SIGINT."""
 
-    def __init__(self, name, args, tmp_path, env, stdout=None, priority=0):
-        """``priority``: SCHED_FIFO priority set on the process at once (before it starts its
-        threads, which inherit it), as hosm-bringup does for the recorder."""
+    def __init__(self, name, args, tmp_path, env, stdout=None):
         self.name = name
         self.log_path = tmp_path / f'{name}.log'
         self._log = open(self.log_path, 'wb')
@@ -344,11 +346,6 @@ class Proc:
         self.proc = subprocess.Popen(args, env=env, stdout=self._out or self._log,
                                      stderr=self._log if self._out else subprocess.STDOUT,
                                      start_new_session=True)
-        if priority:
-            try:
-                os.sched_setscheduler(self.proc.pid, os.SCHED_FIFO, os.sched_param(priority))
-            except OSError:
-                pass  # not permitted: normal scheduling, as the nodes' own setting
         self._signalled = False
 
     @property

@@ -640,7 +640,8 @@ def _check_lockstep(env, tmp_path: Path, sim_metrics: dict) -> None:
     done, bags = _launch(env, cwd, "timing:=lockstep")
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     assert len(bags) == 1, done.stdout[-4000:]
-    # The simulator waited for the subscriptions hosm-bringup names (its parameters line).
+    # The launch file gave the simulator the subscriptions to wait for that hosm-bringup
+    # gives it (its parameters line).
     assert f"wait_for_subscriptions='{loop_subscriptions(True)}'" in done.stdout + done.stderr, done.stdout[-4000:]
     analyzed = _analyze(env, bags[0])
     keys = [k for k in sim_metrics if k != "settings"]

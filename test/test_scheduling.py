@@ -28,10 +28,11 @@ stop.set()
 
 
 def test_nice_reaches_every_thread_those_started_before_and_after():
-    out = subprocess.run([sys.executable, "-c", NICE_CHILD, "7"], capture_output=True, text=True,
+    # 19, the highest niceness: raising it needs no privilege, whatever the runner's own.
+    out = subprocess.run([sys.executable, "-c", NICE_CHILD, "19"], capture_output=True, text=True,
                          timeout=60, check=True).stdout.split()
-    assert out[0] == "[]"  # nothing it could not do (raising niceness needs no privilege)
-    assert out[1:] == ["7", "7", "7"]  # the main thread and both others
+    assert out[0] == "[]"  # nothing it could not do
+    assert out[1:] == ["19", "19", "19"]  # the main thread and both others
 
 
 def test_the_kernel_limit_is_read_as_the_kernel_says_it():
@@ -46,7 +47,8 @@ def test_the_kernel_limit_is_read_as_the_kernel_says_it():
 
 
 def test_a_priority_and_a_niceness_together_are_refused_naming_nice():
-    from hosm_ros.nodes.spinning import apply_realtime  # rclpy
+    pytest.importorskip("rclpy")
+    from hosm_ros.nodes.spinning import apply_realtime
 
     values = {"realtime_priority": 30, "nice": -5, "cpu_affinity": "", "lock_memory": False}
     with pytest.raises(ParameterError, match=r"^nice: -5 beside realtime_priority 30"):

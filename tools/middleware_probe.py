@@ -45,6 +45,7 @@ Run with the venv's interpreter, on a machine with nothing else running::
 """
 
 import argparse
+import contextlib
 import os
 import re
 import subprocess
@@ -156,19 +157,37 @@ class RtTimeSampler:
             self._thread.join()
 
 
-def start_spinner(fifo: bool) -> subprocess.Popen:
-    """A process that spins on the last CPU, at SCHED_FIFO :data:`SPINNER_PRIORITY` if ``fifo``."""
-    cpu = max(os.sched_getaffinity(0))
-    policy = f"os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param({SPINNER_PRIORITY}))\n" if fifo else ""
-    return subprocess.Popen([sys.executable, "-c", f"import os\nos.sched_setaffinity(0, {{{cpu}}})\n{policy}"
-                                                   "while True:\n    pass"], stdin=subprocess.DEVNULL)
+class Spinner:
+    """Between ``with`` entry and exit, a process that spins on the last CPU, at SCHED_FIFO
+    :data:`SPINNER_PRIORITY` if ``fifo``. If it is gone before the exit (SCHED_FIFO refused:
+    it exits at once), the probe stops with an error: its case would have measured the
+    graph alone."""
+
+    def __init__(self, fifo: bool):
+        self.fifo = fifo
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "Spinner":
+        cpu = max(os.sched_getaffinity(0))
+        policy = f"os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param({SPINNER_PRIORITY}))\n" if self.fifo else ""
+        self.proc = subprocess.Popen([sys.executable, "-c", f"import os\nos.sched_setaffinity(0, {{{cpu}}})\n"
+                                                            f"{policy}while True:\n    pass"], stdin=subprocess.DEVNULL)
+        return self
+
+    def __exit__(self, kind, *exc) -> None:
+        alive = self.proc.poll() is None
+        self.proc.kill()
+        self.proc.wait()
+        if not alive and kind is None:
+            sys.exit(f"middleware_probe: the spinner exited during the run (status {self.proc.returncode}; "
+                     f"SCHED_FIFO {SPINNER_PRIORITY} refused?)")
 
 
 def run(profile: Path, duration: float, log: Path, join: bool = False, spinner: str | None = None,
         overlay: Path | None = None, busy: int = 0) -> dict:
     """One real-time run of the graph on ``profile`` (with ``join``: beside ros2 CLI calls; with
-    ``spinner`` "fifo" or "normal": beside :func:`start_spinner`; with ``overlay``: with a bag,
-    on that real-time overlay; beside ``busy`` busy processes at normal priority, as ``make
+    ``spinner`` "fifo" or "normal": beside a :class:`Spinner`; with ``overlay``: with a bag, on
+    that real-time overlay, the CPUs' real-time time read (:class:`RtTimeSampler`); beside ``busy`` busy processes at normal priority, as ``make
     bench``'s loaded runs): its figures."""
     env = environment(profile)
     stolen = stolen_jiffies()
@@ -177,20 +196,17 @@ def run(profile: Path, duration: float, log: Path, join: bool = False, spinner: 
     if join:
         joiner = threading.Thread(target=join_repeatedly, args=(env, time.monotonic() + duration, calls))
         joiner.start()
-    spin = start_spinner(spinner == "fifo") if spinner else None
     bag = log.with_suffix(".mcap")
     recording = ["--bag", str(bag), "--realtime", str(overlay)] if overlay else ["--no-bag"]
     bag.unlink(missing_ok=True)
-    try:
-        with RtTimeSampler() as rt, BusyProcesses(busy):
-            proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "realtime", "--duration",
-                                   f"{duration:g}", *recording, "--log", str(log)],
-                                  env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                                  timeout=300 + duration)
-    finally:
-        if spin is not None:
-            spin.kill()
-            spin.wait()
+    with contextlib.ExitStack() as stack:
+        if spinner:
+            stack.enter_context(Spinner(spinner == "fifo"))
+        rt = stack.enter_context(RtTimeSampler()) if overlay else None  # the recorder case's measurement
+        stack.enter_context(BusyProcesses(busy))
+        proc = subprocess.run([str(BIN / "hosm-bringup"), "--timing", "realtime", "--duration", f"{duration:g}",
+                               *recording, "--log", str(log)], env=env, stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True, timeout=300 + duration)
     if joiner is not None:
         joiner.join()
     text = proc.stderr + (log.read_text() if log.exists() else "")
@@ -198,7 +214,7 @@ def run(profile: Path, duration: float, log: Path, join: bool = False, spinner: 
     if proc.returncode != 0 or not sim or not ctl:
         sys.exit(f"middleware_probe: hosm-bringup failed (exit {proc.returncode}):\n{text[-3000:]}")
     kept = RECORDED.search(text)
-    return {"rt_most": rt.most, "kept": f"{kept.group(1)} states recorded" if kept else "-",
+    return {"rt_most": rt.most if rt else None, "kept": f"{kept.group(1)} states recorded" if kept else "-",
             "in_period": float(sim.group(1)), "trips": int(sim.group(2)), "stalls": int(sim.group(3)),
             "stalled_ms": float(sim.group(4)), "p99": float(sim.group(5)), "max": float(sim.group(6)),
             "missed": int(ctl.group(1)), "stolen": stolen_jiffies() - stolen,

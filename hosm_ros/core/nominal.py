@@ -107,8 +107,9 @@ def fit_nominal_model(params: PlantParams | None = None) -> NominalModel:
     voltages = np.concatenate([-u_pos[::-1], [0.0], u_pos])
     # The flow law (valve_flow) on the grid: each orifice's flow is its conductance times
     # the flow of a unit conductance (orifice_flow), so q(u, p) = c_s(u) f_in(p) - c_e(u)
-    # f_out(p), an outer product of 201 + 241 evaluations instead of 48k (the controller's
-    # start-up: 0.16 s of CPU; test_nominal checks it against valve_flow point by point).
+    # f_out(p), an outer product: 2 x 241 orifice_flow calls and 201 valve_conductances
+    # instead of 48k valve_flow calls (the controller's start-up: 0.16 s of CPU;
+    # test_nominal checks it against valve_flow point by point).
     b, T = params.critical_ratio, params.T
     f_in = np.array([orifice_flow(1.0, params.p_supply, p, b, T) for p in pressures])
     f_out = np.array([orifice_flow(1.0, p, params.p_exhaust, b, T) for p in pressures])

@@ -439,6 +439,7 @@ class Plant:
             return sign * c * flow_k * p_up * sqrt(max(1.0 - s * s, 0.0))
 
         def chamber(u: float, pr: float) -> tuple[float, float]:
+            # valve_conductances and valve_flow inlined: this runs at every RK4 stage.
             o = u / u_max
             o = 1.0 if o > 1.0 else (-1.0 if o < -1.0 else o)
             q_in = orifice(c_max * ((o if o > 0.0 else 0.0) + leak), ps, pr)

@@ -70,7 +70,7 @@ What it counts
 
 Real time
     Off sim time, the real-time settings (``realtime_priority``, ``cpu_affinity``,
-    ``lock_memory``: :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`) apply to all its
+    ``lock_memory``, ``nice``: :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`) apply to all its
     threads, the middleware's included, once the node exists, as in the loop's
     nodes; ``config/realtime.yaml`` puts it at 20, below the loop and the
     reference, above normal work (``docs/realtime.md``). On sim time nothing is

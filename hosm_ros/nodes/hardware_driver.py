@@ -82,8 +82,8 @@ Threads
     runs the command callback and the transitions. Writes to the board and the
     watchdog's state share one lock. Warnings from either loop go
     through :class:`~hosm_ros.nodes.spinning.LoopLogger` (once a second per kind).
-    The real-time settings (``realtime_priority``, ``cpu_affinity``, ``lock_memory``)
-    apply to both threads and the middleware's.
+    The real-time settings (``realtime_priority``, ``cpu_affinity``, ``lock_memory``,
+    ``nice``) apply to both threads and the middleware's.
 
 Clock
     The node runs on the system clock (``use_sim_time`` is refused): the board's

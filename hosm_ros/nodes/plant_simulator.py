@@ -45,7 +45,7 @@ Timing (parameter ``timing``)
         rather than published late: the plant integrates on, the ``sample``
         counter shows the gap. The counts and latencies are logged at the end.
         The real-time settings (``realtime_priority``, ``cpu_affinity``,
-        ``lock_memory``: :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`) apply
+        ``lock_memory``, ``nice``: :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`) apply
         in this timing only: on a busy machine a woken normal process may wait
         milliseconds for a core.
 

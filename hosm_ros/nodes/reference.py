@@ -51,7 +51,7 @@ Timing
         2026-12-24, before this rule; 0 of 4 beside two busy processes after it).
 
 In real time the node takes the real-time settings (``realtime_priority``,
-``cpu_affinity``, ``lock_memory``, :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`):
+``cpu_affinity``, ``lock_memory``, ``nice``, :data:`~hosm_ros.nodes.spinning.REALTIME_SPECS`):
 ``config/realtime.yaml`` puts it on ``SCHED_FIFO`` below the loop's nodes, so that
 normal-priority work cannot hold back the samples the controller needs and the
 loop's threads always preempt it.

@@ -274,8 +274,9 @@ REALTIME_SPECS = [
               "in RAM (mlockall; needs root, CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK)",
               read_only=True),
     ParamSpec("nice", int, 0, "", "real time, with realtime_priority 0: the niceness of every thread of "
-              "the node (-20 .. 19; below 0 needs root or CAP_SYS_NICE): above normal work without "
-              "spending the kernel's real-time budget", min=-20, max=19, read_only=True),
+              "the node (below 0 needs root or CAP_SYS_NICE): above normal work without spending the "
+              "kernel's real-time budget (refused beside a realtime_priority)", min=-20, max=19,
+              read_only=True),
 ]
 class LoopLogger:
     """Log from a 1 kHz loop: at most once per ``period`` s per key, and cheaply.
