@@ -600,7 +600,7 @@ def receivers(tmp_path_factory):
         yield {'simulator': sim_name, 'driver': drv_name, 'procs': procs}
     finally:
         codes = stop_all(procs)
-    assert codes == {'plant_simulator': 0, 'hardware_driver': 0}, [p.log for p in procs]
+    assert codes == {'plant_simulator': 0, 'hardware_driver': 0}, [p.log[-6000:] for p in procs]  # stacks at the end
 
 
 def test_foreign_publisher_on_the_command_topic_is_reported(node_executor, receivers):

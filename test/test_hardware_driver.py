@@ -62,6 +62,7 @@ PY = sys.executable
 DEFAULT = config_file('calibration_default.yaml')
 START_TIMEOUT = 30.0  # s, a node's start-up on a busy 2-core machine
 STOP_TIMEOUT = 20.0  # s, SIGINT to exit
+ABORT_TIMEOUT = 5.0  # s, SIGABRT (the stacks written) to exit
 COMMAND_TIMEOUT = 0.005  # s, the driver's default watchdog timeout
 # The safe-state bound of docs/hardware-contract.md: command_timeout plus the sample
 # thread's wake-up, at most one period on an idle machine; the test allows 10 ms of
@@ -378,12 +379,19 @@ class Proc:
             self.proc.send_signal(sig)
 
     def stop(self, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
+        """``sig``, then wait; None if it had to be killed. A node still there after
+        ``timeout`` gets SIGABRT first: faulthandler (run_node) writes every thread's
+        Python stack to its log, where the failure shows it."""
         self.send(sig)
         try:
             return self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+            self.proc.send_signal(signal.SIGABRT)
+            try:
+                self.proc.wait(timeout=ABORT_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
             return None
         finally:
             self._log.close()

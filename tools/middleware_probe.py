@@ -32,6 +32,14 @@ reads every CPU's real-time time in the current period (``rt_rq .rt_time``) ever
 and each run prints the busiest CPU's most, against the budget (that thread's own reads,
 about 0.8 ms each, count in it too, the same in both cases).
 
+``exits``: rounds of a real-time ``plant_simulator`` (no controller) and an unconfigured
+``hardware_driver`` started together, stopped together with one SIGINT each after 2.5 s:
+each must exit with status 0 within 20 s. One that does not gets ``py-spy dump --native``
+(if ``py-spy`` is on the PATH) and then SIGABRT, whose faulthandler dump of the Python
+stacks goes to its log; the probe stops at the first such hang and prints both. (A node
+that hung at exit in native code: about 1 in 100 rounds on 2026-12-24, the driver in
+``release_state_machine`` once, the simulator before its summary once in ``make test``.)
+
 Printed per run and per case: answered in period, the command latency p99 and max (the
 simulator's count), the states the controller missed, the driver-side watchdog trips,
 the simulator's own stalls, and the host's stolen CPU meanwhile.
@@ -42,12 +50,15 @@ Run with the venv's interpreter, on a machine with nothing else running::
     .venv/bin/python tools/middleware_probe.py joiners [--rounds 2] [--duration 20]
     .venv/bin/python tools/middleware_probe.py rtlimit [--rounds 2] [--duration 6.05]
     .venv/bin/python tools/middleware_probe.py recorder [--rounds 3] [--duration 6.05] [--busy 2]
+    .venv/bin/python tools/middleware_probe.py exits [--rounds 200]
 """
 
 import argparse
 import contextlib
 import os
 import re
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -221,6 +232,52 @@ def run(profile: Path, duration: float, log: Path, join: bool = False, spinner: 
             "calls": f"{sum(calls)} of {len(calls)} answered" if join else "-"}
 
 
+EXIT_TIMEOUT = 20.0  # s for a node to exit after SIGINT (the tests' STOP_TIMEOUT)
+EXITS_RUN_TIME = 2.5  # s between the start and the SIGINT
+
+
+def exits(rounds: int) -> int:
+    """:data:`EXITS_RUN_TIME` s of a real-time simulator and an unconfigured driver, then one
+    SIGINT each, ``rounds`` times or until one does not exit in :data:`EXIT_TIMEOUT` s:
+    0 if every one exited with 0, else 1 (the hung one's stacks printed)."""
+    env = environment(PROFILE)
+    py_spy = shutil.which("py-spy")
+    with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
+        for k in range(rounds):
+            logs = {name: Path(tmp) / f"{name}.log" for name in ("plant_simulator", "hardware_driver")}
+            cmds = {"plant_simulator": [str(BIN / "plant_simulator"), "--ros-args", "-r", f"__node:=sim_exit{k}",
+                                        "-p", "wait_for_subscribers:=0"],
+                    "hardware_driver": [sys.executable, "-m", "hosm_ros.nodes.hardware_driver", "--ros-args",
+                                        "-r", f"__node:=drv_exit{k}", "-p", "autostart:=false"]}
+            procs = {name: subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=logs[name].open("w"),
+                                            stderr=subprocess.STDOUT, start_new_session=True)
+                     for name, cmd in cmds.items()}
+            time.sleep(EXITS_RUN_TIME)
+            for proc in procs.values():
+                proc.send_signal(signal.SIGINT)
+            codes, hung = {}, []
+            for name, proc in procs.items():
+                try:
+                    codes[name] = proc.wait(timeout=EXIT_TIMEOUT)
+                except subprocess.TimeoutExpired:
+                    codes[name] = "hung"
+                    stack = (subprocess.run([py_spy, "dump", "--native", "--pid", str(proc.pid)], capture_output=True,
+                                            text=True).stdout if py_spy else "(no py-spy on the PATH)")
+                    proc.send_signal(signal.SIGABRT)  # faulthandler: the Python stacks, to the log
+                    time.sleep(2.0)
+                    proc.kill()
+                    proc.wait()
+                    hung.append((name, stack))
+            print(f"round {k + 1}: {codes}", flush=True)
+            if hung or any(code != 0 for code in codes.values()):
+                for name, stack in hung:
+                    print(f"--- {name}: py-spy dump --native\n{stack}\n--- {name}: its log's end\n"
+                          f"{logs[name].read_text(errors='replace')[-4000:]}")
+                return 1
+    print(f"{rounds} rounds: every node exited with 0")
+    return 0
+
+
 def span(runs: list[dict], key: str, fmt: str) -> str:
     """``min-max`` of ``key`` over ``runs`` (one value when they are equal)."""
     low, high = (f"{f(r[key] for r in runs):{fmt}}" for f in (min, max))
@@ -267,7 +324,11 @@ def main(argv=None) -> int:
     rc.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
     rc.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
                                                         "(default 0; make bench's loaded runs: 2)")
+    ex = sub.add_parser("exits", help="a simulator and an unconfigured driver stopped together, until one hangs")
+    ex.add_argument("--rounds", type=int, default=200, help="rounds at most (default 200)")
     a = ap.parse_args(argv)
+    if a.what == "exits":
+        return exits(a.rounds)
     if a.what == "recorder":
         print(rt_limit_text(), flush=True)
         shipped = REPO / "config" / "realtime.yaml"
