@@ -37,8 +37,8 @@ about 0.8 ms each, count in it too, the same in both cases).
 each must exit with status 0 within 20 s. One that does not gets ``py-spy dump --native``
 (if ``py-spy`` is on the PATH) and then SIGABRT, whose faulthandler dump of the Python
 stacks goes to its log; the probe stops at the first such hang and prints both. (A node
-that hung at exit in native code: about 1 in 100 rounds on 2026-12-24, the driver in
-``release_state_machine`` once, the simulator before its summary once in ``make test``.)
+that hung at exit in native code, 2026-12-24: the driver in ``release_state_machine``,
+once in 217 rounds; the simulator before its summary, once in 4 full ``make test`` runs.)
 
 Printed per run and per case: answered in period, the command latency p99 and max (the
 simulator's count), the states the controller missed, the driver-side watchdog trips,
