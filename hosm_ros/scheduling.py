@@ -89,8 +89,9 @@ def set_realtime(priority: int, cpus: set[int] | None = None, lock_memory: bool 
     controller_manager does the same). Only for loops that sleep most of the time:
     the kernel's real-time budget (:func:`rt_limit`) is shared by every FIFO thread of
     a CPU, and spending it stops them all. A negative ``nice`` instead puts a node
-    above normal work without spending that budget (the recorder's choice,
-    ``config/realtime.yaml``).
+    above normal work without spending that budget, though normal work can still
+    preempt it (docs/realtime.md, "The kernel's real-time limit": the recorder stays at
+    SCHED_FIFO for that).
     Each thread is set (``/proc/self/task``), so threads the middleware started with
     the participant are covered; those it starts later inherit policy, priority and
     affinity from the thread that creates them (``pthread_create``'s default

@@ -65,8 +65,8 @@ FOREVER = -1  # rcl_wait timeout: block until something is ready
 SIGNAL_SHUTDOWN_TIMEOUT = 1.0
 # s: an in-loop turn (a due timer, the executor's turn) longer than this is logged, at most
 # every SLOW_TURN_LOG_PERIOD s: the loop waited that long. (Once-a-second stops of the
-# simulator, 9-54 ms, came in 3 benches of 6 on 2026-12-24, cause not found: this names the
-# callback if it is one of these.)
+# simulator, 9-54 ms, came in 3 benches of 6 on 2026-12-24; this log saw none of them in a
+# callback, and the kernel's real-time budget fits them: docs/realtime.md.)
 SLOW_TURN = 0.005
 SLOW_TURN_LOG_PERIOD = 10.0
 
