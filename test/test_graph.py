@@ -74,6 +74,19 @@ def _run(name: str, *args: str, env: dict) -> str:
     return proc.stdout
 
 
+def assert_same_run(recorded: dict, offline: dict) -> None:
+    """The bag's signals (``signals_from_bag``) are ``offline``'s (``simulate``'s), bit for
+    bit: every sample on its instant, every state, reference, command and surface."""
+    n = len(offline["t"])
+    assert np.array_equal(recorded["sample"], np.arange(n))
+    assert np.array_equal(np.round(recorded["t"] * 1e9).astype(np.int64), recorded["sample"] * round(T * 1e9))
+    for key in ("position", "velocity", "pressure_p", "pressure_n", "position_ref", "velocity_ref",
+                "pressure_ref", "u_p", "u_n", "surface", "sigma_2", "air_consumed", "true_pressure_n"):
+        assert np.array_equal(recorded[key], offline[key]), key
+    assert np.array_equal(recorded["saturated"], offline["saturated"].astype(bool))
+    assert np.array_equal(recorded["phase"], offline["phase"])
+
+
 @pytest.mark.parametrize("mode", ["siso", "mimo"])
 def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     bag, text = _bringup(tmp_path, ros_env, "--mode", mode, "--timing", "lockstep", "--seed", str(SEED),
@@ -85,13 +98,7 @@ def test_lockstep_equals_offline(mode, tmp_path, ros_env):
     n = len(result.signals["t"])
     assert len(s["sample"]) == n, text
     assert (s["missing_commands"], s["missing_reference"], s["missing_status"], s["missing_truth"]) == (0, 0, 0, 0)
-    assert np.array_equal(s["sample"], np.arange(n))
-    assert np.array_equal(np.round(s["t"] * 1e9).astype(np.int64), s["sample"] * round(T * 1e9))
-    for key in ("position", "velocity", "pressure_p", "pressure_n", "position_ref", "velocity_ref",
-                "pressure_ref", "u_p", "u_n", "surface", "sigma_2", "air_consumed", "true_pressure_n"):
-        assert np.array_equal(s[key], result.signals[key]), key
-    assert np.array_equal(s["saturated"], result.signals["saturated"].astype(bool))
-    assert np.array_equal(s["phase"], result.signals["phase"])
+    assert_same_run(s, result.signals)
     # The recorder's log time on sim time is the sim time at reception (the last /clock
     # received before): the simulator publishes /clock = t_k, then state and truth k, and
     # waits for command k before t_{k+1}, so these three are logged at their own stamps.
@@ -137,10 +144,8 @@ def test_lockstep_equals_offline_with_another_delay(delay, tmp_path, ros_env):
     s = bag_reader.signals_from_bag(bag)
     n = len(s["sample"])
     assert n == round(2.0 / T) + 1, text
-    assert np.array_equal(s["sample"], np.arange(n))
     assert np.any(np.abs(s["velocity_ref"]) > 0.1)  # the carriage moved
-    for key in ("position", "velocity", "pressure_p", "pressure_n", "u_p", "u_n", "surface", "true_pressure_n"):
-        assert np.array_equal(s[key], result.signals[key][:n]), key
+    assert_same_run(s, {key: value[:n] for key, value in result.signals.items()})
 
 
 def test_realtime_runs_and_tracks(tmp_path, ros_env):
