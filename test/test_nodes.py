@@ -207,12 +207,15 @@ BAD = [
     ("reference", "sampling_period:=0.0", "sampling_period"),
     ("reference", "lookahead:=1.0", "lookahead"),  # more than the /reference queue holds
     ("reference", "nice:=-21", "nice"),  # below Linux's -20
+    # Each valid alone, refused together at start, whatever the timing (lock-step applies neither)
+    ("controller", "use_sim_time:=true realtime_priority:=40 nice:=-5", "nice"),
+    ("plant_simulator", "timing:=lockstep realtime_priority:=40 nice:=-5", "nice"),
 ]
 
 
 @pytest.mark.parametrize("name,param,culprit", BAD, ids=[f"{n}-{p}" for n, p, _ in BAD])
 def test_bad_parameter_exits_2_naming_it(name, param, culprit, ros_env, tmp_path):
-    proc, out = _start(name, param, env=ros_env, tmp_path=tmp_path)
+    proc, out = _start(name, *param.split(), env=ros_env, tmp_path=tmp_path)
     try:
         rc = proc.wait(timeout=GRAPH_TIMEOUT)
     except subprocess.TimeoutExpired:

@@ -143,7 +143,7 @@ from hosm_ros.bag.reader import CLOCK_TOPIC
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import ERROR, OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import REALTIME_SPECS, apply_realtime, init_rclpy, note_signals, parse_cpu_list
+from hosm_ros.nodes.spinning import REALTIME_SPECS, apply_realtime, check_realtime, init_rclpy, note_signals
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_recorder"
@@ -432,7 +432,7 @@ class BagRecorder(Node):
         _check_split(self._storage, v["max_bag_size"], v["max_bag_duration"])
         self._topics = _check_topics(v["topics"])
         settings = _check_settings(v["settings"])
-        parse_cpu_list(v["cpu_affinity"])  # applied later (main), checked now
+        check_realtime(v)  # applied later (main), checked now
         make_folder(path)  # every parameter checked: nothing is created for a bad one
         self._depth = v["queue_depth"]
         # ros_params refuses run-time changes of undeclared parameters: fixed for the run.

@@ -110,6 +110,7 @@ from hosm_ros.nodes.spinning import (
     REALTIME_SPECS,
     LoopLogger,
     apply_realtime,
+    check_realtime,
     freeze_startup_objects,
     run_node,
 )
@@ -262,6 +263,7 @@ class Controller(LifecycleNode):
         """
         super().__init__(NODE_NAME, **node_options)
         self.values = v = declare(self, SPECS, self._on_change)
+        check_realtime(v)  # applied later (run), checked now, whatever the timing
         self.params = ControllerParams(**{name: v[name] for name in _CORE_FIELDS})
         self.bounds = StateBounds(v, self.params.sampling_period)
         self.period_ns = round(self.params.sampling_period * 1e9)

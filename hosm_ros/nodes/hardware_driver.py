@@ -119,7 +119,7 @@ from hosm_ros.drivers.safety import APPLIED, REJECTED, RETRACTED, STALL_PERIODS,
 from hosm_ros.drivers.udp import FLAG_SAFE, RawCommand, RawSample
 from hosm_ros.nodes.managed import AUTOSTART, Transitions, autostart, release_state_machine, state_label
 from hosm_ros.nodes.spinning import (REALTIME_SPECS, HotSubscriptions, LoopLogger, apply_realtime,
-                                     format_percentiles, freeze_startup_objects, run_node, set_stamp)
+                                     check_realtime, format_percentiles, freeze_startup_objects, run_node, set_stamp)
 from hosm_ros.paths import config_file
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
@@ -168,6 +168,7 @@ class HardwareDriver(LifecycleNode):
         """``node_options``: passed to ``LifecycleNode`` (``context``, ``parameter_overrides``, ...), for tests."""
         super().__init__(NODE_NAME, **node_options)
         self.values = v = declare(self, SPECS, on_change=self._on_change)
+        check_realtime(v)  # applied on configure, checked now
         if self.get_parameter("use_sim_time").value:
             raise ParameterError("use_sim_time", "must be false: the board's sample instants are on the "
                                                  "system clock")

@@ -106,7 +106,7 @@ from hosm_ros.diagnostics import (ERROR, OK, WARN, Diagnostics, PublisherCheck, 
 from hosm_ros.drivers.safety import APPLIED, SAFE_COMMAND, STALL_PERIODS, CommandWatchdog, command_valid
 from hosm_ros.drivers.timed_plant import TimedPlant
 from hosm_ros.nodes.spinning import (REALTIME_SPECS, SPIN_TIME, HotSubscriptions, LoopLogger, apply_realtime,
-                                     format_percentiles, freeze_startup_objects, run_node, set_stamp)
+                                     check_realtime, format_percentiles, freeze_startup_objects, run_node, set_stamp)
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "plant_simulator"
@@ -236,6 +236,7 @@ class PlantSimulator(Node):
         super().__init__(NODE_NAME, **node_options)
         self.values = declare(self, SPECS, on_change=self._on_change)
         v = self.values
+        check_realtime(v)  # applied later (run), checked now, whatever the timing
         self.params = plant_of(v)
         self.timing = v["timing"]
         self.period_ns = round(self.params.sampling_period * 1e9)

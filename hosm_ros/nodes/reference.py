@@ -76,7 +76,8 @@ from hosm_ros import qos
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.core.trajectory import STROKE_MAX, STROKE_MIN, Trajectory, TrajectoryParams
 from hosm_ros.diagnostics import OK, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import REALTIME_SPECS, SERVICE_PERIOD, HotSubscriptions, apply_realtime, run_node
+from hosm_ros.nodes.spinning import (REALTIME_SPECS, SERVICE_PERIOD, HotSubscriptions, apply_realtime,
+                                     check_realtime, run_node)
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "reference"
@@ -130,6 +131,7 @@ class ReferenceNode(Node):
         """``node_options``: passed to ``Node`` (``context``, ``parameter_overrides``, ...), for tests."""
         super().__init__(NODE_NAME, **node_options)
         self.values = v = declare(self, SPECS)
+        check_realtime(v)  # applied later (run), checked now, whatever the timing
         self.trajectory = Trajectory(TrajectoryParams(**{n: v[n] for n in _TRAJECTORY_FIELDS}))
         self.period = v["sampling_period"]
         self.period_ns = round(self.period * 1e9)

@@ -49,7 +49,7 @@ from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, rt_limit_text, set_realtime
 
 __all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
-           "await_shutdown",
+           "await_shutdown", "check_realtime",
            "init_rclpy", "format_percentiles", "freeze_startup_objects", "note_signals", "parse_cpu_list",
            "run_node", "set_realtime", "set_stamp", "try_shutdown"]
 
@@ -278,6 +278,8 @@ REALTIME_SPECS = [
               "kernel's real-time budget (refused beside a realtime_priority)", min=-20, max=19,
               read_only=True),
 ]
+
+
 class LoopLogger:
     """Log from a 1 kHz loop: at most once per ``period`` s per key, and cheaply.
 
@@ -330,9 +332,10 @@ def format_percentiles(values: list[float]) -> str:
     return f"p50 {percentile(v, 0.5) * 1e3:.3f} / p99 {percentile(v, 0.99) * 1e3:.3f} / max {v[-1] * 1e3:.3f} ms"
 
 
-def apply_realtime(node, values: dict) -> None:
-    """:func:`set_realtime` with the node's :data:`REALTIME_SPECS` ``values``, logging the
-    outcome on ``node`` (nothing to do: nothing logged).
+def check_realtime(values: dict) -> set[int]:
+    """Check the node's :data:`REALTIME_SPECS` ``values`` together, applying nothing: each
+    node calls it as it reads its parameters, whether its timing applies them or not.
+    Returns the CPUs of ``cpu_affinity`` (empty: any).
 
     Raises
     ------
@@ -342,11 +345,18 @@ def apply_realtime(node, values: dict) -> None:
     """
     from hosm_ros.core.errors import ParameterError
 
-    priority, lock, nice = values["realtime_priority"], values["lock_memory"], values["nice"]
-    cpus = parse_cpu_list(values["cpu_affinity"])
+    priority, nice = values["realtime_priority"], values["nice"]
     if priority and nice:
         raise ParameterError("nice", f"{nice} beside realtime_priority {priority}: SCHED_FIFO threads have no "
                                      "niceness; set one of the two")
+    return parse_cpu_list(values["cpu_affinity"])
+
+
+def apply_realtime(node, values: dict) -> None:
+    """:func:`set_realtime` with the node's :data:`REALTIME_SPECS` ``values`` (checked by
+    :func:`check_realtime`), logging the outcome on ``node`` (nothing to do: nothing logged)."""
+    priority, lock, nice = values["realtime_priority"], values["lock_memory"], values["nice"]
+    cpus = check_realtime(values)
     if not (priority or cpus or lock or nice):
         return
     problems = set_realtime(priority, cpus, lock, nice)
