@@ -423,7 +423,8 @@ def driver_summary(log):
     numbers = {
         'samples': r'(\d+) samples published', 'board_gaps': r'board gaps (\d+)', 'overruns': r'overruns (\d+)',
         'applied': r'commands applied (\d+)', 'late': r'\(late (\d+)\)', 'ignored': r'ignored (\d+)',
-        'ahead': r'ahead (\d+)', 'rejected': r'rejected (\d+)',
+        'ahead': r'ahead (\d+)', 'rejected': r'rejected (\d+)', 'missing': r'missing (\d+)',
+        'inactive': r'while inactive (\d+)',
         'timeouts': r'watchdog timeouts (\d+)', 'own_stalls': r'own stalls (\d+)', 'safe_writes': r'safe writes (\d+)',
     }
     out = {k: int(re.search(p, text).group(1)) for k, p in numbers.items()}
@@ -706,6 +707,13 @@ def test_watchdog_writes_the_safe_command_when_commands_stop(node_executor, tmp_
     # last trip is the silence this test made.)
     assert d['rejected'] == 3 and d['ahead'] == 1 and d['ignored'] == 1, d['text']
     assert d['timeouts'] >= 1, d['text']
+    # Every sample published from the first one answered on was answered by an applied
+    # command or is counted missing, the silent tail to the exit included. (A sample
+    # number a board gap or an overrun skipped was never published: it is neither.)
+    assert d['inactive'] == 0, d['text']  # active before the board's first sample
+    tail = d['samples'] - answered[0]
+    assert tail <= d['applied'] + d['missing'] <= tail + d['board_gaps'] + d['overruns'], d['text']
+    assert d['missing'] >= d['samples'] - answered[-1] - 1, d['text']  # the tail alone
     # Safe writes: one at start, one with every sample while safe (before the first 1 V
     # command and after each trip), one at exit.
     assert d['safe_writes'] >= d['timeouts'] + 2 and summary['safe_commands'] >= d['timeouts'] + 1, (d, summary)

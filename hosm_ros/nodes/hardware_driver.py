@@ -22,8 +22,10 @@ data-acquisition board instead of a model (``docs/hardware-contract.md``):
   that same sample which is the safe command (written: ``retracted``, the
   controller taking its answer back); ``ahead``: a sample not published yet. A
   command arriving more than T after its state is applied all the same (it is
-  the newest) and counted late; a published sample no applied command answered
-  is counted missing (when a newer one is applied).
+  the newest) and counted late; a sample published while active that no applied
+  command answered is counted missing (when a newer one is applied, or when the
+  driver stops applying commands: deactivated, shut down, at exit), except those
+  before the first command applied since activation.
 
 Lifecycle (a managed node, ``rclpy.lifecycle``; :mod:`hosm_ros.nodes.managed`)
     *unconfigured* (board closed) -> ``configure``: the calibration is loaded, the
@@ -309,7 +311,7 @@ class HardwareDriver(LifecycleNode):
 
     def _deactivate(self) -> None:
         with self._lock:
-            self._active = False
+            self._stop_applying()
             self._write_safe(self._last_seq)
             self.watchdog.hold()
         self.get_logger().info("inactive: safe command written; commands ignored")
@@ -321,7 +323,7 @@ class HardwareDriver(LifecycleNode):
             self._thread.join(JOIN_TIMEOUT)
             self._thread = None
         with self._lock:
-            self._active = False
+            self._stop_applying()
             if self._opened:
                 self._write_safe(self._last_seq)
                 self.watchdog.hold()
@@ -363,6 +365,19 @@ class HardwareDriver(LifecycleNode):
         """Samples published strictly between samples ``a`` and ``b`` (the board's gaps are not)."""
         lo, hi = self._ordinal_of.get(a), self._ordinal_of.get(b)
         return max(hi - lo - 1 if lo is not None and hi is not None else b - a - 1, 0)
+
+    def _unanswered_tail(self) -> int:
+        """Under the lock: the samples published since the one the command in force
+        answered, if active and a command was applied since activation (else 0): missing
+        unless a newer command comes."""
+        if not self._active or self._fresh or self._published <= self._applied:
+            return 0
+        return self._published_between(self._applied, self._published) + 1
+
+    def _stop_applying(self) -> None:
+        """Under the lock: inactive from now on; the unanswered tail counted missing."""
+        self.counts["missing"] += self._unanswered_tail()
+        self._active = False
 
     def _on_command(self, msg: ValveCommand, info) -> None:
         c = self.counts
@@ -486,7 +501,7 @@ class HardwareDriver(LifecycleNode):
             if not self._stop.is_set() and rclpy.ok(context=self.context):
                 log.fatal(f"sample thread failed: {exc!r}; writing the safe command")
                 with self._lock:
-                    self._active = False
+                    self._stop_applying()
                     self._write_safe(self._last_seq)
                     self.watchdog.hold()
                 raise
@@ -584,10 +599,12 @@ class HardwareDriver(LifecycleNode):
 
     def summary(self) -> str:
         c = self.counts
+        with self._lock:
+            missing = c["missing"] + self._unanswered_tail()  # still active: the tail as well
         transport = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in self.backend.counters().items())
         return (f"summary: {c['samples']} samples published (board gaps {c['daq_gaps']}, overruns "
                 f"{c['overruns']}, out of range {c['out_of_range']}, board restarts {c['daq_restarts']}); "
-                f"commands applied {c['applied']} (late {c['late']}), missing {c['missing']}, retracted "
+                f"commands applied {c['applied']} (late {c['late']}), missing {missing}, retracted "
                 f"{c['retracted']}, held {c['held']}, ignored {c['ignored']}, ahead {c['ahead']}, rejected "
                 f"{c['rejected']}, while "
                 f"inactive {c[INACTIVE]}; {self.watchdog.describe()}, safe writes {c['safe_writes']}; "
