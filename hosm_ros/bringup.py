@@ -12,7 +12,7 @@ Examples
 
 What it does
     Starts the nodes as separate processes (the console scripts beside this
-    Python, else ``python -m hosm_ros.nodes.<name>``), each in a session and
+    Python, else ``python -m hosm_ros.entry <name>``), each in a session and
     process group of its own, with ``--ros-args --params-file FILE`` plus the
     run's overrides, on this machine only (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``)
     and on ``ROS_DOMAIN_ID`` (inherited, else chosen and printed).
@@ -283,9 +283,8 @@ def loop_subscriptions(record: bool) -> str:
 
 def _command(name: str, params_files: list[Path], overrides: dict) -> list[str]:
     exe = Path(sys.executable).parent / name
-    module = "drivers" if name == "fake_daq" else "nodes"
     argv = ([str(exe)] if exe.is_file() and os.access(exe, os.X_OK)
-            else [sys.executable, "-m", f"hosm_ros.{module}.{name}"])
+            else [sys.executable, "-m", "hosm_ros.entry", name])
     if name == "fake_daq":  # not a ROS node: its own options
         for key, value in overrides.items():
             argv += [f"--{key.replace('_', '-')}", str(value)]

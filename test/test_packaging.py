@@ -154,6 +154,21 @@ def test_console_scripts_installed():
             f'console script {name} is in neither {candidates[0]} nor {candidates[1]}'
 
 
+def test_every_process_of_the_graph_starts_through_the_entry_module():
+    # hosm_ros.entry notes SIGINT and SIGTERM before the heavy imports (test_signals):
+    # every node's executable and fake_daq's go through it, each to its module's main().
+    import importlib
+
+    from hosm_ros import entry
+
+    through = {name: target for name, target in _console_scripts().items() if target.startswith('hosm_ros.entry:')}
+    assert through == {name: f'hosm_ros.entry:{name}' for name in entry.MODULES}, through
+    nodes = {p.stem for p in (REPO / 'hosm_ros' / 'nodes').glob('*.py')} - {'__init__', 'managed', 'spinning'}
+    assert {name for name, module in entry.MODULES.items() if module.startswith('hosm_ros.nodes.')} == nodes
+    for module in entry.MODULES.values():
+        assert callable(importlib.import_module(module).main), module
+
+
 def test_ament_index_knows_hosm_ros():
     from ament_index_python.packages import get_package_prefix, get_package_share_directory
 

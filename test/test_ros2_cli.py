@@ -206,10 +206,13 @@ def run_node(env, tmp: Path, exe: str, *ros_args: str, cwd=None) -> Proc:
 
 
 def console_scripts() -> dict[str, str]:
-    """setup.py's console scripts: name -> module."""
+    """setup.py's console scripts: name -> the module whose main() it runs (through
+    hosm_ros.entry for the graph's processes)."""
+    from hosm_ros.entry import MODULES
     from test_packaging import _console_scripts
 
-    return {name: target.split(":")[0] for name, target in _console_scripts().items()}
+    return {name: MODULES[name] if target.startswith("hosm_ros.entry:") else target.split(":")[0]
+            for name, target in _console_scripts().items()}
 
 
 def node_info(env, name: str) -> dict[str, dict[str, str]]:

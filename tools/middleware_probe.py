@@ -36,9 +36,21 @@ about 0.8 ms each, count in it too, the same in both cases).
 ``hardware_driver`` started together, stopped together with one SIGINT each after 2.5 s:
 each must exit with status 0 within 20 s. One that does not gets ``py-spy dump --native``
 (if ``py-spy`` is on the PATH) and then SIGABRT, whose faulthandler dump of the Python
-stacks goes to its log; the probe stops at the first such hang and prints both. (A node
-that hung at exit in native code, 2026-12-24: the driver in ``release_state_machine``,
-once in 217 rounds; the simulator before its summary, once in 4 full ``make test`` runs.)
+stacks goes to its log; the probe stops at the first such hang and prints both. (Seen
+2026-12-24: the driver hung at exit in native code, in ``release_state_machine``, once in
+217 rounds; and both nodes running on with their SIGINT lost, once in 45 rounds beside a
+test run: Python had dropped the KeyboardInterrupt raised during their imports, which
+``hosm_ros.entry`` has prevented since.)
+
+``starts``: rounds of a simulator and a driver started together, by their executables
+and by ``python -m`` their modules in turn, beside busy processes, each pair sent SIGINT
+at one random instant of its start (0.3-2.5 s, the same for both ways in a round);
+``--ignored``: the nodes start with SIGINT ignored, as a background job of a
+non-interactive shell (``cmd &`` in a script) does. An executable notes the signal from
+its first instant (``hosm_ros.entry``); a module run by ``python -m`` imports rclpy and
+the rest first, and there Python's KeyboardInterrupt can be dropped ("Exception ignored
+in: ... _get_module_lock ... cb"), or the ignored signal is simply ignored, and the node
+runs on with its stop lost. Printed: each way's outcomes.
 
 Printed per run and per case: answered in period, the command latency p99 and max (the
 simulator's count), the states the controller missed, the driver-side watchdog trips,
@@ -51,11 +63,13 @@ Run with the venv's interpreter, on a machine with nothing else running::
     .venv/bin/python tools/middleware_probe.py rtlimit [--rounds 2] [--duration 6.05]
     .venv/bin/python tools/middleware_probe.py recorder [--rounds 3] [--duration 6.05] [--busy 2]
     .venv/bin/python tools/middleware_probe.py exits [--rounds 200]
+    .venv/bin/python tools/middleware_probe.py starts [--rounds 100] [--busy 2] [--seed 1] [--ignored]
 """
 
 import argparse
 import contextlib
 import os
+import random
 import re
 import shutil
 import signal
@@ -70,6 +84,7 @@ from pathlib import Path
 import yaml
 
 from hosm_ros.bench import BusyProcesses
+from hosm_ros.nodes.spinning import TEARDOWN_TIMEOUT
 from hosm_ros.scheduling import rt_limit_text
 
 REPO = Path(__file__).resolve().parent.parent
@@ -247,7 +262,7 @@ def exits(rounds: int) -> int:
             logs = {name: Path(tmp) / f"{name}.log" for name in ("plant_simulator", "hardware_driver")}
             cmds = {"plant_simulator": [str(BIN / "plant_simulator"), "--ros-args", "-r", f"__node:=sim_exit{k}",
                                         "-p", "wait_for_subscribers:=0"],
-                    "hardware_driver": [sys.executable, "-m", "hosm_ros.nodes.hardware_driver", "--ros-args",
+                    "hardware_driver": [str(BIN / "hardware_driver"), "--ros-args",
                                         "-r", f"__node:=drv_exit{k}", "-p", "autostart:=false"]}
             procs = {name: subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=logs[name].open("w"),
                                             stderr=subprocess.STDOUT, start_new_session=True)
@@ -276,6 +291,75 @@ def exits(rounds: int) -> int:
                 return 1
     print(f"{rounds} rounds: every node exited with 0")
     return 0
+
+
+STARTS_WINDOW = (0.3, 2.5)  # s after the start: from Python's first handler to the running loop
+VIAS = ("executable", "python -m")
+
+
+def _start_argv(name: str, via: str, k: int) -> list[str]:
+    """The node ``name`` (``plant_simulator`` or ``hardware_driver``, no graph to wait for)
+    started by its executable (through ``hosm_ros.entry``) or by ``python -m`` its module
+    (whose imports run before anything notes a signal)."""
+    start = [str(BIN / name)] if via == "executable" else [sys.executable, "-m", f"hosm_ros.nodes.{name}"]
+    param = "wait_for_subscribers:=0" if name == "plant_simulator" else "autostart:=false"
+    return [*start, "--ros-args", "-r", f"__node:={name}_start{k}", "-p", param]
+
+
+def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
+    """``rounds`` rounds, beside ``busy`` busy processes: a simulator and a driver started
+    together, by each way in :data:`VIAS` in turn, each pair sent SIGINT at one random
+    instant of :data:`STARTS_WINDOW` (the same for both ways in a round; ``seed``). With
+    ``ignored`` they start with SIGINT ignored, as the background jobs of a
+    non-interactive shell do (POSIX: an asynchronous list without job control), else with
+    its default action. Each process's outcome is counted: exit 0; killed by the signal
+    (status -2: before Python installed its handler); another status (a traceback); or
+    its stop lost (still running :data:`EXIT_TIMEOUT` s on, then killed). Logs with
+    "Exception ignored" (a KeyboardInterrupt Python dropped) are counted too, and those of
+    a teardown ended at :data:`~hosm_ros.nodes.spinning.TEARDOWN_TIMEOUT` (status 1, a
+    middleware that spun in its teardown: ``bounded_teardown``). 0 if every process
+    started by its executable exited with 0 or -2, else 1."""
+    # The children inherit an ignored SIGINT across exec, a handler as the default action.
+    signal.signal(signal.SIGINT, signal.SIG_IGN if ignored else signal.default_int_handler)
+    rng = random.Random(seed)
+    outcomes = {via: {"exit 0": 0, "killed by the signal (-2)": 0, "another status": 0, "stop lost": 0,
+                      "'Exception ignored' logged": 0, "teardown ended at its bound": 0} for via in VIAS}
+    env = environment(PROFILE)
+    with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp, BusyProcesses(busy):
+        for k in range(rounds):
+            delay = rng.uniform(*STARTS_WINDOW)
+            for via in VIAS:
+                logs = {name: Path(tmp) / f"{name}.log" for name in ("plant_simulator", "hardware_driver")}
+                procs = {name: subprocess.Popen(_start_argv(name, via, k), env=env, stdin=subprocess.DEVNULL,
+                                                stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+                         for name, log in logs.items()}
+                time.sleep(delay)
+                for proc in procs.values():
+                    proc.send_signal(signal.SIGINT)
+                codes = {}
+                for name, proc in procs.items():
+                    try:
+                        codes[name] = proc.wait(timeout=EXIT_TIMEOUT)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.wait()
+                        codes[name] = "stop lost"
+                    count = outcomes[via]
+                    code = codes[name]
+                    count["exit 0" if code == 0 else "killed by the signal (-2)" if code == -signal.SIGINT
+                          else "stop lost" if code == "stop lost" else "another status"] += 1
+                    text = logs[name].read_text(errors="replace")
+                    count["'Exception ignored' logged"] += "Exception ignored" in text
+                    count["teardown ended at its bound"] += f"Timeout (0:00:{TEARDOWN_TIMEOUT:02.0f})!" in text
+                    if code not in (0, -signal.SIGINT):
+                        print(f"--- round {k + 1}, {via}, {name}: {code}; its log's end:\n{text[-1500:]}")
+                print(f"round {k + 1}, {via}: SIGINT {delay:.3f} s after the start: {codes}", flush=True)
+    print(f"{rounds} rounds beside {busy} busy processes, SIGINT {STARTS_WINDOW[0]}-{STARTS_WINDOW[1]} s after "
+          f"the start (seed {seed}), started with SIGINT {'ignored' if ignored else 'at its default'}; processes:")
+    for via in VIAS:
+        print(f"  by {via}: " + ", ".join(f"{what} {n}" for what, n in outcomes[via].items()))
+    bad = outcomes["executable"]
+    return 1 if bad["another status"] or bad["stop lost"] else 0
 
 
 def span(runs: list[dict], key: str, fmt: str) -> str:
@@ -326,9 +410,18 @@ def main(argv=None) -> int:
                                                         "(default 0; make bench's loaded runs: 2)")
     ex = sub.add_parser("exits", help="a simulator and an unconfigured driver stopped together, until one hangs")
     ex.add_argument("--rounds", type=int, default=200, help="rounds at most (default 200)")
+    st = sub.add_parser("starts", help="a simulator and a driver sent SIGINT during their start, started by "
+                                       "their executables and by python -m")
+    st.add_argument("--rounds", type=int, default=100, help="rounds (default 100)")
+    st.add_argument("--busy", type=int, default=2, help="busy processes at normal priority beside (default 2)")
+    st.add_argument("--seed", type=int, default=1, help="seed of the signals' instants (default 1)")
+    st.add_argument("--ignored", action="store_true", help="start the nodes with SIGINT ignored, as a background "
+                                                           "job of a non-interactive shell")
     a = ap.parse_args(argv)
     if a.what == "exits":
         return exits(a.rounds)
+    if a.what == "starts":
+        return starts(a.rounds, a.busy, a.seed, a.ignored)
     if a.what == "recorder":
         print(rt_limit_text(), flush=True)
         shipped = REPO / "config" / "realtime.yaml"

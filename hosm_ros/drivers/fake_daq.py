@@ -66,6 +66,7 @@ from hosm_ros.core.errors import HosmError, ParameterError
 from hosm_ros.core.plant import Plant, PlantParams
 from hosm_ros.drivers.calibration import Calibration, load_calibration
 from hosm_ros.drivers.udp import DaqSocket, RawCommand, RawSample
+from hosm_ros.entry import RECEIVED
 from hosm_ros.cli.plant_options import add_plant_arguments, plant_params
 from hosm_ros.paths import config_file
 from hosm_ros.scheduling import set_realtime
@@ -398,6 +399,8 @@ def main(argv: list[str] | None = None) -> int:
         daq.stop()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if RECEIVED:  # noted by the executable (hosm_ros.entry) before this handler: stop as well
+        daq.stop()
     for problem in set_realtime(args.realtime_priority):
         print(f"fake_daq: {problem}", file=sys.stderr, flush=True)
     print(f"fake_daq: plant {params.mass:g} kg, noise {args.noise}, seed {args.seed}, "

@@ -109,7 +109,9 @@ from hosm_ros.bag.schema import has_header_and_sample
 from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import init_rclpy, note_signals, try_shutdown
+from hosm_ros.entry import note_signals
+from hosm_ros.nodes.spinning import (bounded_teardown, init_rclpy, settle_signal, signalled_before_start,
+                                     try_shutdown)
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
@@ -584,6 +586,8 @@ def main(args=None):
     if init_rclpy(NODE_NAME, args, signal_handler_options=SignalHandlerOptions.ALL):
         return 2
     logger = rclpy.logging.get_logger(NODE_NAME)
+    if signalled_before_start(logger):
+        return 0
     node = None
     status = 0
     try:
@@ -602,14 +606,16 @@ def main(args=None):
     except SubscriberTimeout as exc:
         logger.error(str(exc))
         status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass  # SIGINT / SIGTERM: stopped by the user
     finally:
         if node is not None:
-            summary = node.summary()
-            node.destroy_node()
-            logger.info(summary + (f" (stopped by {_received[0]})" if _received else ""))
-        try_shutdown()
+            settle_signal(node.context)
+            logger.info(node.summary() + (f" (stopped by {_received[0]})" if _received else ""))
+        with bounded_teardown():
+            if node is not None:
+                node.destroy_node()
+            try_shutdown()
     return status
 
 

@@ -143,7 +143,9 @@ from hosm_ros.bag.reader import CLOCK_TOPIC
 from hosm_ros.bag.writer import BagWriteError
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import ERROR, OK, PERIOD, WARN, Diagnostics, Report, Window
-from hosm_ros.nodes.spinning import REALTIME_SPECS, apply_realtime, check_realtime, init_rclpy, note_signals
+from hosm_ros.entry import note_signals
+from hosm_ros.nodes.spinning import (REALTIME_SPECS, apply_realtime, bounded_teardown, check_realtime, init_rclpy,
+                                     signalled_before_start)
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_recorder"
@@ -744,6 +746,8 @@ def main(args=None):
     if init_rclpy(NODE_NAME, args, signal_handler_options=SignalHandlerOptions.NO):
         return 2
     logger = rclpy.logging.get_logger(NODE_NAME)
+    if signalled_before_start(logger):
+        return 0
     node = None
     status = 0
     try:
@@ -762,7 +766,7 @@ def main(args=None):
         else:  # while subscribing to the first topics
             logger.error(f"disk full / write failed: {exc}")
             status = EXIT_WRITE_FAILED
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass  # a signal: the normal end of a recording
     except BaseException:
         # A signal that shuts the context down during a wait can surface as an
@@ -778,10 +782,12 @@ def main(args=None):
             try:
                 node.close(logger)  # first: the recording complete, whatever comes next
             finally:
-                node.destroy_node()
+                with bounded_teardown():
+                    node.destroy_node()
             if node.write_error is not None:
                 status = EXIT_WRITE_FAILED
-        rclpy.try_shutdown()
+        with bounded_teardown():
+            rclpy.try_shutdown()
     return status
 
 

@@ -29,10 +29,11 @@ busy while idle.)
 
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import gc
 import math
-import signal
+import os
 import sys
 import time
 
@@ -44,14 +45,16 @@ from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 
 from hosm_ros.diagnostics import percentile
+from hosm_ros.entry import RECEIVED, note_signals
 from hosm_ros.paths import use_fastdds_profile
 from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, rt_limit_text, set_realtime
 
 __all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
            "await_shutdown", "check_realtime",
-           "init_rclpy", "format_percentiles", "freeze_startup_objects", "note_signals", "parse_cpu_list",
-           "run_node", "set_realtime", "set_stamp", "try_shutdown"]
+           "init_rclpy", "format_percentiles", "freeze_startup_objects", "parse_cpu_list",
+           "run_node", "set_realtime", "set_stamp", "settle_signal", "signalled_before_start", "try_shutdown",
+           "bounded_teardown"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the other entities are looked at (HotSubscriptions.serve)
 FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whatever is ready
@@ -63,6 +66,9 @@ FOREVER = -1  # rcl_wait timeout: block until something is ready
 # s: how long, after a signal, HotSubscriptions.destroy and run_node wait for rclpy's signal
 # thread to shut the context down (it does so right after triggering the guard conditions)
 SIGNAL_SHUTDOWN_TIMEOUT = 1.0
+# s: how long a node's teardown (destroying the node, rclpy's shutdown) may take before
+# the process is ended (bounded_teardown); about 0.1 s normally, 1 s on a busy machine
+TEARDOWN_TIMEOUT = 5.0
 # s: an in-loop turn (a due timer, the executor's turn) longer than this is logged, at most
 # every SLOW_TURN_LOG_PERIOD s: the loop waited that long. (Once-a-second stops of the
 # simulator, 9-54 ms, came in 3 benches of 6 on 2026-12-24; this log saw none of them in a
@@ -109,7 +115,8 @@ class HotSubscriptions:
         Raises
         ------
         ExternalShutdownException
-            On SIGINT or SIGTERM, or when the context is shut down.
+            On SIGINT or SIGTERM (rclpy's guard condition, or the signal noted:
+            :mod:`hosm_ros.entry`), or when the context is shut down.
         """
         ws = self._wait_set
         ws.clear_entities()
@@ -117,7 +124,7 @@ class HotSubscriptions:
             ws.add_subscription(sub.handle)
         ws.add_guard_condition(self._sigint.handle)
         ws.wait(int(timeout_ns) if timeout_ns >= 0 else FOREVER)
-        if ws.get_ready_entities("guard_condition") or not self._context.ok():
+        if ws.get_ready_entities("guard_condition") or not self._context.ok() or RECEIVED:
             self._signalled = True
             raise ExternalShutdownException()
         ready = ws.get_ready_entities("subscription")
@@ -371,26 +378,6 @@ def apply_realtime(node, values: dict) -> None:
              + (f"; {rt_limit_text()}" if priority else ""))
 
 
-_SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
-
-
-def note_signals() -> list[str]:
-    """Install Python handlers for SIGINT and SIGTERM that only note the signal.
-
-    Call before ``rclpy.init``: rclpy's handlers then chain to these instead of
-    Python's default SIGINT handler, which would raise KeyboardInterrupt anywhere
-    (in the middle of a callback). Returns the list the names are appended to.
-    """
-    received: list[str] = []
-
-    def _note(signum, _frame) -> None:
-        received.append(_SIGNAL_NAMES.get(signum, str(signum)))
-
-    for signum in _SIGNAL_NAMES:
-        signal.signal(signum, _note)
-    return received
-
-
 def init_rclpy(name: str, args=None, **options) -> int:
     """``rclpy.init``; 0, or 2 with the reason on stderr when rcl refuses the command line
     (``-p alpha:=`` with no value, an unknown ``--ros-args`` flag): bad input, not a crash.
@@ -414,12 +401,17 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     """The ``main()`` of a loop node: build it, run it until a signal, return the exit status.
 
     ``make()`` builds the node; ``node.run(executor)`` runs it until shutdown; then
-    ``node.close()`` (if it has one: the driver's safe command), and
-    ``node.summary()`` (if it has one; a line or None) is logged after ``destroy_node`` (a live node's logger would
-    publish to the dead ``/rosout``).
+    ``node.close()`` (if it has one: the driver's safe command), ``node.summary()`` (if it
+    has one; a line or None) is logged, after a signal once rclpy's signal thread has shut
+    the context down (:func:`settle_signal`), and the node is destroyed and rclpy shut down
+    within :func:`bounded_teardown`.
 
-    Exit status: 0 after SIGINT/SIGTERM (the normal way to stop a node; Jazzy
-    raises KeyboardInterrupt or ExternalShutdownException) or the end of the run;
+    SIGINT and SIGTERM are noted (:func:`hosm_ros.entry.note_signals`, installed here if
+    the executable has not already), never raised: one that came before ``rclpy.init``
+    ends the run before the node is built; after it, rclpy's handler shuts the context
+    down and the node's wait raises ExternalShutdownException.
+
+    Exit status: 0 after SIGINT/SIGTERM (the normal way to stop a node) or the end of the run;
     2 for a :class:`~hosm_ros.core.errors.ParameterError` ("invalid parameter
     ...", naming it) or a command line rcl cannot parse; ``errors[type]`` for the
     error types given (their text logged).
@@ -427,6 +419,7 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     from hosm_ros.core.errors import ParameterError  # the core stays import-light
 
     codes = {ParameterError: 2, **(errors or {})}
+    note_signals()
     # A crash in native code prints every thread's Python stack on stderr, the node's log
     # (how the SIGSEGV at SIGINT that HotSubscriptions.destroy now avoids showed itself:
     # the main thread as "Thread", not "Current thread", the fault in a native one).
@@ -434,6 +427,8 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     if init_rclpy(name, args):
         return 2
     logger = rclpy.logging.get_logger(name)
+    if signalled_before_start(logger):
+        return 0
     node = None
     status = 0
     try:
@@ -444,14 +439,15 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     except tuple(codes) as exc:
         status = next(code for kind, code in codes.items() if isinstance(exc, kind))
         logger.error(f"invalid parameter {exc}" if isinstance(exc, ParameterError) else str(exc))
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     except Exception:
         # A signal that shuts the context down can surface as another error: an RCLError
-        # while the node is being built, or, Python's KeyboardInterrupt pending inside a
-        # pybind11 call, "RuntimeError: Unable to convert call argument" from a take (a
-        # simulator at SIGINT, 2026-12-23), raised before rclpy's signal thread has shut
-        # the context down. Such an error is the end of the run once the context is down.
+        # while the node is being built or from a take, raised before rclpy's signal
+        # thread has finished shutting the context down. (Before the signals were noted,
+        # a KeyboardInterrupt pending inside a pybind11 call came out as "RuntimeError:
+        # Unable to convert call argument" from a take: a simulator at SIGINT,
+        # 2026-12-23.) Such an error is the end of the run once the context is down.
         if not await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT):
             raise
     finally:
@@ -459,11 +455,65 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
             if hasattr(node, "close"):
                 node.close()
             summary = node.summary() if hasattr(node, "summary") else None
-            node.destroy_node()
             if summary:
-                logger.info(summary)
-        try_shutdown()
+                settle_signal(node.context)
+                logger.info(summary)  # before the teardown, which can hang (bounded_teardown)
+        with bounded_teardown():
+            if node is not None:
+                node.destroy_node()
+            try_shutdown()
     return status
+
+
+def settle_signal(context) -> None:
+    """After SIGINT or SIGTERM (noted: :data:`hosm_ros.entry.RECEIVED`): wait at most
+    :data:`SIGNAL_SHUTDOWN_TIMEOUT` s for rclpy's signal thread to have shut ``context``
+    down, so that what is logged next (to ``/rosout`` too) does not race that shutdown.
+    Without a signal: at once."""
+    if RECEIVED:
+        await_shutdown(context, SIGNAL_SHUTDOWN_TIMEOUT)
+
+
+@contextlib.contextmanager
+def bounded_teardown():
+    """Around a node's teardown (``destroy_node``, rclpy's shutdown): the process ends with
+    status 1 if it has not finished within :data:`TEARDOWN_TIMEOUT` s, with every thread's
+    Python stack on stderr after ``Timeout (0:00:05)!`` (faulthandler's own thread, which
+    needs no GIL).
+
+    Why: destroying the DDS participant can spin for ever. Fast DDS 2.14's
+    ``DomainParticipantImpl::set_listener(nullptr)``, which rmw_fastrtps' ``destroy_participant``
+    calls, waits for the discovery callback in flight with an infinite deadline, and where
+    ``std::condition_variable`` does not wait on the steady clock natively (these wheels'
+    build) that wait returns at once and loops, holding the participant's mutex nearly all
+    the time: the callback's thread, which needs that mutex to finish, cannot get it
+    (eProsima/Fast-DDS#6513). Seen 2026-12-24: a simulator's main thread spinning in
+    ``rcl_node_fini`` -> ``destroy_participant`` -> ``set_listener`` beside a receive thread
+    blocked in ``MyRTPSParticipantListener::onReaderDiscovery`` (gdb), 20 s and more, once
+    in 400 rounds of ``tools/middleware_probe.py starts``-like stops beside busy processes; and the driver
+    in ``release_state_machine``'s fini, once in 217 rounds. The summary is logged before.
+
+    The thread also leaves SCHED_FIFO first (the others keep theirs): spinning at the
+    loop's priority it would hold up the other real-time work of its CPU, the peers'
+    exits included."""
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # 0: the calling thread
+    faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+
+
+def signalled_before_start(logger) -> bool:
+    """Right after :func:`init_rclpy`: whether SIGINT or SIGTERM was noted before rclpy's
+    handler was in place (which then had no context to shut down). If so it is logged and
+    the context shut down: the node is not to be started."""
+    if not RECEIVED:
+        return False
+    logger.info(f"{RECEIVED[0]} before the start: not started")
+    try_shutdown()
+    return True
 
 
 def try_shutdown() -> None:
