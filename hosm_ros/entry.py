@@ -10,20 +10,23 @@ a busy machine, and Python's own SIGINT handler raises ``KeyboardInterrupt`` whe
 main thread is. During an import that can be a weakref callback of importlib's module
 locks, where Python drops it with ``Exception ignored in: <function
 _get_module_lock.<locals>.cb ...>`` on stderr: the node then started and ran on with its
-stop lost, until a SIGKILL. (Seen 2026-12-24 with ``tools/middleware_probe.py``'s
-``exits`` rounds and a hand-run variant with the signal sent 0.3-2.5 s after the start
-beside two busy processes: a driver, a simulator and driver pair; before that, once in a
-full ``make test``, in teardown.) A noted signal cannot be dropped:
+stop lost, until a SIGKILL (a driver sent SIGINT 0.34 s after its start beside two busy
+processes, 2026-12-24). A SIGINT inherited as ignored (a background job of a
+non-interactive shell) stayed ignored until ``rclpy.init`` installed rclpy's handler,
+with the same end. A noted signal cannot be dropped or ignored:
 :func:`~hosm_ros.nodes.spinning.run_node` looks at :data:`RECEIVED` once rclpy's handlers
-are in place (and stops the node at once if a signal came before), the nodes' loops look
-at it on every wake-up, and ``bag_recorder``, ``bag_player`` and ``fake_daq`` stop on it
-as on a signal received later.
+are in place (and stops the node at once if a signal came before), so do ``bag_player``
+and ``bag_recorder``, HotSubscriptions' waits look at it on every wake-up, and ``fake_daq``
+stops on it as on a signal received later.
 
 With these handlers in place no ``KeyboardInterrupt`` is raised at all: rclpy's handler
 (installed by ``rclpy.init``) calls the previous handler, this one, and then shuts the
-contexts down, which is what ends a node's loop. A signal in the ~50 ms before Python
-installs any handler still ends the process with the signal's default action (status -2
-for SIGINT).
+contexts down, which is what ends a node's loop. The window is shrunk, not closed: Python
+installs its own SIGINT handler before it reads ``site`` and the venv's ``.pth`` files
+(the editable install's finder, the ROS wheels' bootstrapper, which re-executes the
+interpreter once when started from a plain shell), and a SIGINT in those first ~50 ms
+still raises ``KeyboardInterrupt`` (a traceback, status -2 or 1), is lost across the
+bootstrapper's re-execution, or, before any handler, ends the process (status -2).
 
 Light on purpose: the standard library only, so that the handlers come before the heavy
 imports. Without the console scripts: ``python -m hosm_ros.entry NAME [ARGS]`` runs the
@@ -89,12 +92,16 @@ fake_daq = _entry("fake_daq")
 
 
 if __name__ == "__main__":
+    # Run as __main__ this file is a module of its own: the nodes import hosm_ros.entry,
+    # and it is that module's RECEIVED they look at.
     import sys
 
-    note_signals()
-    if len(sys.argv) < 2 or sys.argv[1] not in MODULES:
-        print(f"usage: python -m hosm_ros.entry {{{','.join(MODULES)}}} [ARGS]", file=sys.stderr)
+    from hosm_ros import entry
+
+    entry.note_signals()
+    if len(sys.argv) < 2 or sys.argv[1] not in entry.MODULES:
+        print(f"usage: python -m hosm_ros.entry {{{','.join(entry.MODULES)}}} [ARGS]", file=sys.stderr)
         sys.exit(2)
     executable = sys.argv.pop(1)
     sys.argv[0] = executable
-    sys.exit(globals()[executable]())
+    sys.exit(getattr(entry, executable)())

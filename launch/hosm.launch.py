@@ -103,7 +103,7 @@ def _graph(context):
             board = {"daq_port": 61100, "local_port": 61101,
                      **(yaml.safe_load(f) or {}).get("hardware_driver", {}).get("ros__parameters", {})}
         priority = realtime.get("hardware_driver", {}).get("realtime_priority", 0)
-        clock = ExecuteProcess(cmd=[sys.executable, "-m", "hosm_ros.drivers.fake_daq", "--port",
+        clock = ExecuteProcess(cmd=[sys.executable, "-m", "hosm_ros.entry", "fake_daq", "--port",
                                     str(board["daq_port"]), "--driver-port", str(board["local_port"]),
                                     "--duration", value["duration"], "--realtime-priority", str(priority),
                                     "--watchdog", value["board_watchdog"]]

@@ -44,7 +44,7 @@ from messages import NS, stamped
 T0 = 5 * NS  # ns, stamp of sample 0 (simulated time, as a lock-step bag has)
 DURATION = 1.0  # s: the first rest and the start of the first move
 LOOKAHEAD = 20  # samples: references logged this far ahead of their instant
-PLAYER = [sys.executable, '-m', 'hosm_ros.nodes.bag_player']
+PLAYER = [sys.executable, '-m', 'hosm_ros.entry', 'bag_player']
 PY = sys.executable
 MATCH_TIMEOUT = 30.0
 END_TIMEOUT = 60.0
@@ -510,11 +510,11 @@ def test_replay_through_a_controller_with_another_tuning(original, replays, tmp_
     procs = {}
     try:
         procs['controller'] = start('controller', [
-            PY, '-m', 'hosm_ros.nodes.controller', '--ros-args', *PAPER_ARGS, '-p', 'alpha:=400.0',
+            PY, '-m', 'hosm_ros.entry', 'controller', '--ros-args', *PAPER_ARGS, '-p', 'alpha:=400.0',
             '-p', 'use_sim_time:=true',
             '-r', 'actuator/command:=replay/command', '-r', 'controller/status:=replay/status'])
         procs['recorder'] = start('recorder', [
-            PY, '-m', 'hosm_ros.nodes.bag_recorder', '--ros-args', '-p', f'path:={replay}',
+            PY, '-m', 'hosm_ros.entry', 'bag_recorder', '--ros-args', '-p', f'path:={replay}',
             '-p', 'use_sim_time:=true', '-p', 'queue_depth:=10000',
             '-p', 'topics:=[/replay/command, /replay/status, /actuator/state, /reference]',
             '-p', "settings:='{\"mode\": \"siso\", \"alpha\": 400, \"replay_of\": \"original.mcap\"}'"])

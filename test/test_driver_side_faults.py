@@ -261,10 +261,17 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
         # kill's silence did; the never-early check above holds at every trip regardless.
         print(f'{s["timeouts"]} watchdog trips in the run (the machine stalled it): safe state at sample '
               f'{safe_from}, {safe_from - last} after the last command, not timed against the kill')
-    # Until the restart: the first command the simulator applied from the new controller
-    # (its log; the recorder may get the new controller's messages seconds later, as a
+    # From the kill's trip to the restart. The kill's is the last trip before the restart:
+    # its command in force is the killed controller's last one applied. (An earlier trip of
+    # a stalled loop was followed by more of its commands, some of which the recorder, below
+    # the loop's priority, may have lost: from that one, the valves did not stay at 0 V,
+    # 2026-12-24, a run with 6 trips.) The valves are at 0 V from that command's sample plus
+    # the bound, until the first command the simulator applied from the new controller (its
+    # log; the recorder may get the new controller's messages seconds later, as a
     # participant that outlived a kill -9 did here: 1.7 s after the simulator).
-    held = [k for k in after if safe_from <= k <= resumed]
+    killed_last = max(int(_values(st)['in_force_sample']) for st in tripped)
+    onset = killed_last + math.ceil(SIM_SAFE_BOUND / T) + 2  # + the command's own period and rounding
+    held = [k for k in after if onset <= k <= resumed]
     assert held and all(by_sample[k] == (0.0, 0.0) for k in held), 'the safe state did not hold'
     # The restarted controller's law takes the valves back (its first answers are safe ones
     # until its reference subscription has matched).

@@ -407,12 +407,12 @@ def stop_all(procs):
 
 
 def driver_args(daq_port, local_port, *extra):
-    return [PY, '-m', 'hosm_ros.nodes.hardware_driver', '--ros-args', '-p', f'daq_port:={daq_port}',
+    return [PY, '-m', 'hosm_ros.entry', 'hardware_driver', '--ros-args', '-p', f'daq_port:={daq_port}',
             '-p', f'local_port:={local_port}', *extra]
 
 
 def fake_daq_args(daq_port, local_port, *extra):
-    return [PY, '-m', 'hosm_ros.drivers.fake_daq', '--port', str(daq_port), '--driver-port', str(local_port),
+    return [PY, '-m', 'hosm_ros.entry', 'fake_daq', '--port', str(daq_port), '--driver-port', str(local_port),
             '--json', *extra]
 
 

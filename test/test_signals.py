@@ -96,20 +96,26 @@ def _rclpy_loaded(pid: int) -> bool:
     return "librcl.so" in Path(f"/proc/{pid}/maps").read_text()
 
 
-@pytest.mark.parametrize("name,ignored", [("plant_simulator", False), ("hardware_driver", False),
-                                          ("plant_simulator", True)])
-def test_a_sigint_at_any_moment_of_the_start_stops_the_node(name, ignored, ros_env, tmp_path):
+@pytest.mark.parametrize("name,how,ignored", [("plant_simulator", "executable", False),
+                                              ("hardware_driver", "executable", False),
+                                              ("plant_simulator", "executable", True),
+                                              ("hardware_driver", "python -m hosm_ros.entry", False)])
+def test_a_sigint_at_any_moment_of_the_start_stops_the_node(name, how, ignored, ros_env, tmp_path):
     # From the moment the executable's handlers are in (before rclpy is even loaded), to
     # the running node: SIGINT at a spread of instants; each run ends with status 0,
-    # without a traceback or a dropped exception. Also for a node started with SIGINT
-    # ignored, as a background job of a non-interactive shell is (rclpy.init would install
-    # its handler all the same, but only then).
+    # without a traceback or a dropped exception, and the summary logged without an error.
+    # Also for a node started with SIGINT ignored, as a background job of a
+    # non-interactive shell is (rclpy.init would install its handler all the same, but
+    # only then), and by python -m hosm_ros.entry.
+    argv = [str(BIN / name)] if how == "executable" else [sys.executable, "-m", "hosm_ros.entry", name]
     for after in (0.0, 0.05, 0.15, 0.3, 0.6, 1.0, 1.6):
         log = tmp_path / f"{name}-{after}.log"
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if ignored else None  # inherited across exec
+        # Inherited across exec. (Set here rather than in a preexec_fn, which is unsafe in
+        # a process with threads, as this one has once rclpy is up.)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if ignored else None
         try:
             with log.open("w") as out:
-                proc = subprocess.Popen([str(BIN / name), *ARGS[name]], env=ros_env, cwd=tmp_path,
+                proc = subprocess.Popen([*argv, *ARGS[name]], env=ros_env, cwd=tmp_path,
                                         stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
         finally:
             if ignored:
@@ -125,6 +131,9 @@ def test_a_sigint_at_any_moment_of_the_start_stops_the_node(name, ignored, ros_e
         text = _output(proc, log)
         assert proc.returncode == 0, f"SIGINT {after} s after the handlers: status {proc.returncode}\n{text}"
         assert "Traceback" not in text and "Exception ignored" not in text, text
+        lines = text.splitlines()  # rcutils prints a failed /rosout publish after the console line
+        assert not any("summary:" in line and nxt.startswith("Failed to publish log message")
+                       for line, nxt in zip(lines, lines[1:])), text
 
 
 # A teardown that hangs in native code holding the GIL, as rmw_fastrtps' destroy_participant
@@ -136,6 +145,7 @@ from hosm_ros.nodes import spinning
 spinning.TEARDOWN_TIMEOUT = 0.5
 with contextlib.suppress(OSError):
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+print("fifo", int(os.sched_getscheduler(0) == os.SCHED_FIFO), flush=True)
 with spinning.bounded_teardown():
     print("policy", os.sched_getscheduler(0), flush=True)
     ctypes.PyDLL(None).sleep(int(sys.argv[1]))
@@ -153,10 +163,12 @@ def test_a_teardown_is_bounded_and_leaves_real_time(hangs, ros_env):
     assert f"policy {os.SCHED_OTHER}" in done.stdout, done.stdout + done.stderr
     if hangs:
         assert done.returncode == 1 and "done" not in done.stdout, done.stdout + done.stderr
-        assert "Timeout (0:00:00.500000)!" in done.stderr and 'File "<string>", line 9' in done.stderr, done.stderr
+        assert "Timeout (0:00:00.500000)!" in done.stderr and 'File "<string>", line 10' in done.stderr, done.stderr
         assert took < 20, took  # not the 30 s of the hang
     else:
         assert done.returncode == 0 and "done" in done.stdout, done.stdout + done.stderr
+    if "fifo 1" not in done.stdout:
+        pytest.skip("SCHED_FIFO not permitted here: leaving it in the teardown not checked")
 
 
 def test_python_m_entry_runs_an_executable_by_name(ros_env, tmp_path):

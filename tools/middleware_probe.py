@@ -38,9 +38,10 @@ each must exit with status 0 within 20 s. One that does not gets ``py-spy dump -
 (if ``py-spy`` is on the PATH) and then SIGABRT, whose faulthandler dump of the Python
 stacks goes to its log; the probe stops at the first such hang and prints both. (Seen
 2026-12-24: the driver hung at exit in native code, in ``release_state_machine``, once in
-217 rounds; and both nodes running on with their SIGINT lost, once in 45 rounds beside a
-test run: Python had dropped the KeyboardInterrupt raised during their imports, which
-``hosm_ros.entry`` has prevented since.)
+217 rounds: Fast DDS's teardown spinning, bounded since by ``bounded_teardown``; and both
+nodes running on with their SIGINT lost, once in 45 rounds, the probe having been started
+as a background job of a script, so the nodes with SIGINT ignored until ``rclpy.init``:
+``hosm_ros.entry`` notes it from the start since; ``starts`` measures both.)
 
 ``starts``: rounds of a simulator and a driver started together, by their executables
 and by ``python -m`` their modules in turn, beside busy processes, each pair sent SIGINT
@@ -84,7 +85,6 @@ from pathlib import Path
 import yaml
 
 from hosm_ros.bench import BusyProcesses
-from hosm_ros.nodes.spinning import TEARDOWN_TIMEOUT
 from hosm_ros.scheduling import rt_limit_text
 
 REPO = Path(__file__).resolve().parent.parent
@@ -313,14 +313,19 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
     ``ignored`` they start with SIGINT ignored, as the background jobs of a
     non-interactive shell do (POSIX: an asynchronous list without job control), else with
     its default action. Each process's outcome is counted: exit 0; killed by the signal
-    (status -2: before Python installed its handler); another status (a traceback); or
-    its stop lost (still running :data:`EXIT_TIMEOUT` s on, then killed). Logs with
+    (status -2: before any handler, or Python's exit after an uncaught KeyboardInterrupt,
+    whose traceback is in the log); another status (a traceback, e.g. an import failed by
+    the KeyboardInterrupt); or its stop lost (still running :data:`EXIT_TIMEOUT` s on,
+    then killed). Logs with
     "Exception ignored" (a KeyboardInterrupt Python dropped) are counted too, and those of
     a teardown ended at :data:`~hosm_ros.nodes.spinning.TEARDOWN_TIMEOUT` (status 1, a
     middleware that spun in its teardown: ``bounded_teardown``). 0 if every process
     started by its executable exited with 0 or -2, else 1."""
-    # The children inherit an ignored SIGINT across exec, a handler as the default action.
-    signal.signal(signal.SIGINT, signal.SIG_IGN if ignored else signal.default_int_handler)
+    from hosm_ros.nodes.spinning import TEARDOWN_TIMEOUT  # rclpy, for this subcommand alone
+
+    # The children inherit an ignored SIGINT across exec, a handler as the default action:
+    # set for the Popen calls alone, so that the probe itself stays stoppable.
+    start_as = signal.SIG_IGN if ignored else signal.SIG_DFL
     rng = random.Random(seed)
     outcomes = {via: {"exit 0": 0, "killed by the signal (-2)": 0, "another status": 0, "stop lost": 0,
                       "'Exception ignored' logged": 0, "teardown ended at its bound": 0} for via in VIAS}
@@ -330,9 +335,14 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
             delay = rng.uniform(*STARTS_WINDOW)
             for via in VIAS:
                 logs = {name: Path(tmp) / f"{name}.log" for name in ("plant_simulator", "hardware_driver")}
-                procs = {name: subprocess.Popen(_start_argv(name, via, k), env=env, stdin=subprocess.DEVNULL,
-                                                stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
-                         for name, log in logs.items()}
+                previous = signal.signal(signal.SIGINT, start_as)
+                try:
+                    procs = {name: subprocess.Popen(_start_argv(name, via, k), env=env, stdin=subprocess.DEVNULL,
+                                                    stdout=log.open("w"), stderr=subprocess.STDOUT,
+                                                    start_new_session=True)
+                             for name, log in logs.items()}
+                finally:
+                    signal.signal(signal.SIGINT, previous)
                 time.sleep(delay)
                 for proc in procs.values():
                     proc.send_signal(signal.SIGINT)

@@ -8,7 +8,7 @@
 * :mod:`~hosm_ros.drivers.backend`: the pluggable :class:`DaqBackend` interface
   the ``hardware_driver`` node talks to, and the registry selecting one by name.
 * :mod:`~hosm_ros.drivers.fake_daq`: a stand-in I/O board running the simulated
-  plant in real time (``python -m hosm_ros.drivers.fake_daq``).
+  plant in real time (the ``fake_daq`` executable).
 
 The node itself is :mod:`hosm_ros.nodes.hardware_driver`; the contract it keeps is
 ``docs/hardware-contract.md``.

@@ -4,7 +4,7 @@
 Not a ROS node: a plain process that ``hardware_driver`` talks to exactly as it
 would to a board (:mod:`hosm_ros.drivers.udp`)::
 
-    python -m hosm_ros.drivers.fake_daq --port 61100 --driver-port 61101 --duration 6
+    fake_daq --port 61100 --driver-port 61101 --duration 6
 
 Each period T (absolute deadlines t_k = t_0 + k T on the system clock, t_0 on the
 T grid, as ``plant_simulator`` in real time), it

@@ -110,8 +110,8 @@ from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
 from hosm_ros.entry import note_signals
-from hosm_ros.nodes.spinning import (bounded_teardown, init_rclpy, settle_signal, signalled_before_start,
-                                     try_shutdown)
+from hosm_ros.nodes.spinning import (SIGNAL_SHUTDOWN_TIMEOUT, await_shutdown, init_rclpy, signalled_before_start,
+                                     teardown)
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
@@ -608,14 +608,14 @@ def main(args=None):
         status = 1
     except ExternalShutdownException:
         pass  # SIGINT / SIGTERM: stopped by the user
+    except Exception:
+        # A signal that shuts the context down while the player is being built or
+        # publishing can surface as an RCLError: the end of the run once the context is down.
+        if not (_received and await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT)):
+            raise
     finally:
-        if node is not None:
-            settle_signal(node.context)
-            logger.info(node.summary() + (f" (stopped by {_received[0]})" if _received else ""))
-        with bounded_teardown():
-            if node is not None:
-                node.destroy_node()
-            try_shutdown()
+        teardown(node, logger, None if node is None else
+                 node.summary() + (f" (stopped by {_received[0]})" if _received else ""))
     return status
 
 

@@ -776,18 +776,18 @@ def main(args=None):
                 node.stop_reason = "exception"
             raise  # after the finally clause has closed the file
     finally:
-        if node is not None:
-            if _received and node.write_error is None:
-                node.stop_reason = _received[0]
-            try:
+        try:
+            if node is not None:
+                if _received and node.write_error is None:
+                    node.stop_reason = _received[0]
                 node.close(logger)  # first: the recording complete, whatever comes next
-            finally:
-                with bounded_teardown():
+                if node.write_error is not None:
+                    status = EXIT_WRITE_FAILED
+        finally:
+            with bounded_teardown():  # ended at its bound: status 1 too, "Timeout (0:00:05)!" in the log
+                if node is not None:
                     node.destroy_node()
-            if node.write_error is not None:
-                status = EXIT_WRITE_FAILED
-        with bounded_teardown():
-            rclpy.try_shutdown()
+                rclpy.try_shutdown()
     return status
 
 

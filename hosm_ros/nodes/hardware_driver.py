@@ -170,7 +170,7 @@ class HardwareDriver(LifecycleNode):
         """``node_options``: passed to ``LifecycleNode`` (``context``, ``parameter_overrides``, ...), for tests."""
         super().__init__(NODE_NAME, **node_options)
         self.values = v = declare(self, SPECS, on_change=self._on_change)
-        check_realtime(v)  # applied on configure, checked now
+        check_realtime(v)  # applied in run(), checked now
         if self.get_parameter("use_sim_time").value:
             raise ParameterError("use_sim_time", "must be false: the board's sample instants are on the "
                                                  "system clock")
@@ -197,6 +197,7 @@ class HardwareDriver(LifecycleNode):
         # Under the lock.
         self._active = False  # commands are applied
         self._applied = -1  # sample answered by the command in force
+        self._applied_ordinal: int | None = None  # samples published before that one (None: unknown)
         self._fresh = True  # no command applied since activation: no missing ones to count
         self._output_safe = True  # the valves have the safe command (written by the driver or commanded)
         # monotonic ns
@@ -361,10 +362,13 @@ class HardwareDriver(LifecycleNode):
         self.counts["safe_writes"] += 1
 
     # -- commands (executor thread) ------------------------------------------------------
-    def _published_between(self, a: int, b: int) -> int:
-        """Samples published strictly between samples ``a`` and ``b`` (the board's gaps are not)."""
-        lo, hi = self._ordinal_of.get(a), self._ordinal_of.get(b)
-        return max(hi - lo - 1 if lo is not None and hi is not None else b - a - 1, 0)
+    def _published_since_applied(self, b: int) -> int:
+        """Samples published after the one the command in force answered, up to sample
+        ``b`` (excluded; the board's gaps and overruns are not samples published). By the
+        ordinals, that of the command in force kept when it was applied (its sample may be
+        older than the RECENT ones); by the sample numbers if one is unknown."""
+        lo, hi = self._applied_ordinal, self._ordinal_of.get(b)
+        return max(hi - lo - 1 if lo is not None and hi is not None else b - self._applied - 1, 0)
 
     def _unanswered_tail(self) -> int:
         """Under the lock: the samples published since the one the command in force
@@ -372,7 +376,7 @@ class HardwareDriver(LifecycleNode):
         unless a newer command comes."""
         if not self._active or self._fresh or self._published <= self._applied:
             return 0
-        return self._published_between(self._applied, self._published) + 1
+        return self._published_since_applied(self._published) + 1
 
     def _stop_applying(self) -> None:
         """Under the lock: inactive from now on; the unanswered tail counted missing."""
@@ -402,8 +406,9 @@ class HardwareDriver(LifecycleNode):
                 self._output_safe = msg.u_p == 0.0 and msg.u_n == 0.0
                 if verdict == APPLIED:
                     if not self._fresh:
-                        c["missing"] += self._published_between(self._applied, msg.sample)
+                        c["missing"] += self._published_since_applied(msg.sample)
                     self._applied, self._fresh = msg.sample, False
+                    self._applied_ordinal = self._ordinal_of.get(msg.sample)
         c[verdict] += 1
         if verdict == REJECTED:
             self._warn("rejected", lambda: f"command for sample {msg.sample} rejected: u_p = {msg.u_p!r} V, "

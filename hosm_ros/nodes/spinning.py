@@ -51,10 +51,9 @@ from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, rt_limit_text, set_realtime
 
 __all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
-           "await_shutdown", "check_realtime",
+           "await_shutdown", "bounded_teardown", "check_realtime",
            "init_rclpy", "format_percentiles", "freeze_startup_objects", "parse_cpu_list",
-           "run_node", "set_realtime", "set_stamp", "settle_signal", "signalled_before_start", "try_shutdown",
-           "bounded_teardown"]
+           "run_node", "set_realtime", "set_stamp", "signalled_before_start", "teardown", "try_shutdown"]
 
 SERVICE_PERIOD = 0.1  # s, wall: how often the other entities are looked at (HotSubscriptions.serve)
 FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whatever is ready
@@ -401,10 +400,8 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     """The ``main()`` of a loop node: build it, run it until a signal, return the exit status.
 
     ``make()`` builds the node; ``node.run(executor)`` runs it until shutdown; then
-    ``node.close()`` (if it has one: the driver's safe command), ``node.summary()`` (if it
-    has one; a line or None) is logged, after a signal once rclpy's signal thread has shut
-    the context down (:func:`settle_signal`), and the node is destroyed and rclpy shut down
-    within :func:`bounded_teardown`.
+    ``node.close()`` (if it has one: the driver's safe command), and :func:`teardown` with
+    ``node.summary()`` (if it has one; a line or None).
 
     SIGINT and SIGTERM are noted (:func:`hosm_ros.entry.note_signals`, installed here if
     the executable has not already), never raised: one that came before ``rclpy.init``
@@ -451,27 +448,34 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
         if not await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT):
             raise
     finally:
-        if node is not None:
-            if hasattr(node, "close"):
-                node.close()
-            summary = node.summary() if hasattr(node, "summary") else None
-            if summary:
-                settle_signal(node.context)
-                logger.info(summary)  # before the teardown, which can hang (bounded_teardown)
-        with bounded_teardown():
-            if node is not None:
-                node.destroy_node()
-            try_shutdown()
+        if node is not None and hasattr(node, "close"):
+            node.close()
+        teardown(node, logger, node.summary() if node is not None and hasattr(node, "summary") else None)
     return status
 
 
-def settle_signal(context) -> None:
-    """After SIGINT or SIGTERM (noted: :data:`hosm_ros.entry.RECEIVED`): wait at most
-    :data:`SIGNAL_SHUTDOWN_TIMEOUT` s for rclpy's signal thread to have shut ``context``
-    down, so that what is logged next (to ``/rosout`` too) does not race that shutdown.
-    Without a signal: at once."""
-    if RECEIVED:
-        await_shutdown(context, SIGNAL_SHUTDOWN_TIMEOUT)
+def teardown(node, logger, summary: str | None) -> None:
+    """The end of a node's process: log ``summary`` (if any), destroy ``node`` (if any) and
+    shut rclpy down, the last two within :func:`bounded_teardown`.
+
+    The summary is logged before the teardown while the context is up (to ``/rosout``
+    too), so that a teardown ended at its bound still leaves it in the log. After a signal
+    rclpy's signal thread shuts the context down (waited for, at most
+    :data:`SIGNAL_SHUTDOWN_TIMEOUT` s, so that nothing races it), and a logger named as a
+    live node then fails to publish to ``/rosout`` ("Failed to publish log message to
+    rosout: publisher's context is invalid"): the summary comes once the node is
+    destroyed, and a teardown ended at its bound goes without it."""
+    if node is not None and RECEIVED:
+        await_shutdown(node.context, SIGNAL_SHUTDOWN_TIMEOUT)
+    if summary and (node is None or node.context.ok()):
+        logger.info(summary)
+        summary = None
+    with bounded_teardown():
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+    if summary:
+        logger.info(summary)
 
 
 @contextlib.contextmanager
@@ -489,9 +493,11 @@ def bounded_teardown():
     the time: the callback's thread, which needs that mutex to finish, cannot get it
     (eProsima/Fast-DDS#6513). Seen 2026-12-24: a simulator's main thread spinning in
     ``rcl_node_fini`` -> ``destroy_participant`` -> ``set_listener`` beside a receive thread
-    blocked in ``MyRTPSParticipantListener::onReaderDiscovery`` (gdb), 20 s and more, once
-    in 400 rounds of ``tools/middleware_probe.py starts``-like stops beside busy processes; and the driver
-    in ``release_state_machine``'s fini, once in 217 rounds. The summary is logged before.
+    blocked in ``MyRTPSParticipantListener::onReaderDiscovery`` (gdb), 15 s and more, one
+    node exit of 800 stopped during their start beside busy processes (a hand-run variant
+    of ``tools/middleware_probe.py starts``, which counts such exits); before, the driver in
+    ``release_state_machine``'s fini (217 rounds of ``exits``) and a simulator in ``make
+    test``, its log ending before its summary.
 
     The thread also leaves SCHED_FIFO first (the others keep theirs): spinning at the
     loop's priority it would hold up the other real-time work of its CPU, the peers'
