@@ -243,7 +243,10 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # recorder's losses again).
     wall = float(re.search(r'in ([\d.]+) s wall', s['text']).group(1))
     assert len(statuses) >= wall / 2, (len(statuses), wall)
-    silence = float(_values(tripped[0])['last_trip_silence_ms']) * 1e-3
+    # The kill's trip is the last one before the restart (an earlier one is a stall of the
+    # loop's, its silence the stall's: 56 ms once, 2026-12-24); its reports, from then to
+    # the restart, give its silence.
+    silence = float(_values(tripped[-1])['last_trip_silence_ms']) * 1e-3
     print(f'safe state {silence * 1e3:.3f} ms after the last command (bound {SIM_SAFE_BOUND * 1e3:g} ms)')
     assert COMMAND_TIMEOUT < silence <= SIM_SAFE_BOUND
     # never early, at any trip (the summary rounds to 0.01 ms; the watchdog trips strictly after)
