@@ -29,7 +29,7 @@ import pytest
 from messages import stamp_ns
 from test_hardware_driver import (
     BIN, RT_NODE, RT_PRIORITY, RT_RECORDER, RT_REFERENCE, START_TIMEOUT, Proc, driver_args, driver_summary,
-    fake_daq_args, free_udp_ports, stop_all,
+    fake_daq_args, free_udp_ports, stop_all, stop_recorder_last,
 )
 
 T = 0.001  # s, the sampling period of every node here
@@ -207,7 +207,7 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
         resumed = int(re.search(r'commands resumed \(sample (\d+)\)', sim.log[offset:]).group(1))
         time.sleep(AFTER_RESUME)
         codes = {'plant_simulator': sim.stop()}
-        time.sleep(0.3)  # the last messages reach the recorder
+        stop_recorder_last(procs, recorder, bag)
     finally:
         stop_all(procs)
     assert codes['plant_simulator'] == 0, sim.log
@@ -295,16 +295,18 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     if len(tail) * T < MIN_TAIL:
         pytest.skip(f'the restarted controller got its references {(law_from - first) * T:.1f} s after its first '
                     f'answer: {len(tail) * T:.2f} s of run left after its recovery, tracking not judged')
-    answered = len({c.sample for c in commands if c.sample >= start}) / max(len(tail), 1)
+    # The periods closed: commands recorded per period of the tail's span, not per truth
+    # sample recorded (the recorder, below the loop, loses both on a loaded machine: a run
+    # at 52 % in period once counted 1.2 answers per recorded state, 2026-12-24).
+    answered = len({c.sample for c in commands if c.sample >= start}) / (tail[-1].sample - start + 1)
     errors = [abs(g.position - reference[stamp_ns(g.header.stamp)]) for g in tail if stamp_ns(g.header.stamp) in reference]
-    assert len(errors) > 0.9 * len(tail)
-    error = max(errors)
     print(f'after the restart: {100 * answered:.0f} % of the periods answered, max |error| '
-          f'{error * 1e3:.2f} mm from {RECOVERY:g} s after its first law output')
+          f'{max(errors, default=math.nan) * 1e3:.2f} mm from {RECOVERY:g} s after its first law output')
     if answered < HELD_REAL_TIME:
         pytest.skip(f'the machine did not hold 1 kHz after the restart ({100 * answered:.0f} % of the periods '
                     f'answered): tracking not judged')
-    assert error < TRACKING_ERROR
+    assert len(errors) > 0.9 * len(tail), (len(errors), len(tail))
+    assert max(errors) < TRACKING_ERROR
 
 
 # --- (a') stop the simulator itself ----------------------------------------------------------
@@ -361,7 +363,7 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
         continued = time.monotonic()
         time.sleep(AFTER_CONTINUE)
         codes = {'plant_simulator': sim.stop()}
-        time.sleep(0.3)  # the last messages reach the recorder
+        stop_recorder_last(procs, recorder, bag)
     finally:
         stop_all(procs)
     assert codes['plant_simulator'] == 0, sim.log
@@ -412,9 +414,14 @@ def test_stopped_simulator_holds_the_last_command(tmp_path):
     # Its retraction may answer the sample before `before`: the stop can catch the
     # simulator in the middle of publishing `before` (state, then truth), which the
     # controller then gets only after the continue, its watchdog having answered the one
-    # before (seen: statuses 2612 law, 2612 no_state, 2613 law, 2634 law).
-    assert any(st.fault == ControllerStatus.FAULT_NO_STATE for st in status if before - 1 <= st.sample <= after + 5), \
-        [(st.sample, st.fault) for st in status if before - 3 <= st.sample <= after + 5]
+    # before (seen: statuses 2612 law, 2612 no_state, 2613 law, 2634 law). Its status
+    # message says so, or its log does: the recorder, below the loop's priority, may lose
+    # that one message on a loaded machine, and the log keeps at most one such warning a
+    # second (an earlier stall's may have taken it).
+    retracted = [st.sample for st in status if st.fault == ControllerStatus.FAULT_NO_STATE] + \
+        [int(k) for k in re.findall(r'no state for [\d.]+ ms after sample (\d+)', controller.log)]
+    assert any(before - 1 <= k <= after + 5 for k in retracted), \
+        (before, after, retracted, [(st.sample, st.fault) for st in status if before - 3 <= st.sample <= after + 5])
     law = [st.sample for st in status if st.sample > after and st.fault == 0]
     assert law and law[0] < after + 50, (after, law[:5])
 

@@ -406,6 +406,35 @@ def stop_all(procs):
     return {p.name: p.stop() for p in procs}
 
 
+# s without growth of a recorder's file after which it has written what was published (it
+# closes a chunk within 0.05 s of a message; its own 1 Hz diagnostics leave longer quiet
+# stretches), and the longest wait for it
+RECORDER_QUIET = 0.3
+RECORDER_DRAIN = 10.0
+
+
+def stop_recorder_last(procs, recorder, bag):
+    """Stop every process of ``procs`` but ``recorder``, let the recorder write what they
+    published (its file ``bag`` has not grown for :data:`RECORDER_QUIET` s, at most
+    :data:`RECORDER_DRAIN` s), then stop it; return every exit status.
+
+    A recorder below the loop's priority can be seconds behind on a loaded machine, and
+    what it has not taken when its SIGINT comes is lost: a fixed 0.3 s wait once cut a
+    SIGSTOP test's bag off before the stop (2026-12-24)."""
+    codes = stop_all([p for p in procs if p is not recorder])
+    deadline = time.monotonic() + RECORDER_DRAIN
+    size, since = -1, time.monotonic()
+    while time.monotonic() < deadline and recorder.proc.poll() is None:
+        now = time.monotonic()
+        grown = bag.stat().st_size if bag.exists() else 0
+        if grown != size:
+            size, since = grown, now
+        elif now - since >= RECORDER_QUIET:
+            break
+        time.sleep(0.02)
+    return {**codes, recorder.name: recorder.stop()}
+
+
 def driver_args(daq_port, local_port, *extra):
     return [PY, '-m', 'hosm_ros.entry', 'hardware_driver', '--ros-args', '-p', f'daq_port:={daq_port}',
             '-p', f'local_port:={local_port}', *extra]
@@ -496,7 +525,7 @@ def _simulator_run(tmp, env):
             '-p', 'wait_for_subscribers:=3', '-p', 'graph_timeout:=60.0', *RT_NODE], tmp, env))
         rc = sim.wait(START_TIMEOUT + PLANT_DURATION * 5)
         assert rc == 0, sim.log
-        time.sleep(0.3)  # the last answers reach the recorder
+        stop_recorder_last(procs, recorder, bag)
     finally:
         stop_all(procs)
     # The recorder's exit status is its own test's business (test_bag_recorder.py); here
@@ -527,9 +556,9 @@ def _driver_run(tmp, env):
                                  tmp, env, stdout=True))
         rc = daq.wait(START_TIMEOUT + PLANT_DURATION * 5)
         assert rc == 0, daq.log
-        time.sleep(0.3)
+        stop_recorder_last(procs, recorder, bag)
     finally:
-        codes = stop_all(procs)
+        codes = stop_all(procs)  # (the statuses of the processes already stopped too)
     assert codes['hardware_driver'] == 0, driver.log
     return {'bag': bag, 'tracking': _tracking(bag), 'daq': json.loads(daq.out.strip().splitlines()[-1]),
             'driver': driver_summary(driver.log), 'log': driver.log}

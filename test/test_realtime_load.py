@@ -41,6 +41,11 @@ LOOP_PRIORITY = 40  # config/realtime.yaml's
 # was held up by something the test did not start (other real-time work on the machine,
 # the host), as test_graph.py judges it.
 IN_PERIOD = 0.9
+# s the simulator's process was stopped in all (its own stalls) above which tracking is not
+# judged either: normal-priority load cannot stop a SCHED_FIFO 40 thread, the host or the
+# kernel's real-time limit can, and the plant runs on the held command meanwhile (a 52.5 ms
+# stop once took the error past MAX_ERROR, 2026-12-24)
+OWN_STALLS = 0.020
 
 pytestmark = pytest.mark.slow
 
@@ -92,4 +97,9 @@ def test_graph_runs_and_tracks_beside_busy_processes(tmp_path, ros_env):
     if float(in_period.group(1)) < 100 * IN_PERIOD:
         pytest.skip(f"the loop was held up by other real-time work here ({in_period.group(1)} % in period): "
                     + figures)
+    stalled = re.search(r"own stalls \d+ \(([0-9.]+) ms\)", summary[-1])
+    assert stalled, summary[-1]
+    if float(stalled.group(1)) > 1e3 * OWN_STALLS:
+        pytest.skip(f"the simulator's process was stopped for {stalled.group(1)} ms in all (the host or the "
+                    f"kernel's real-time limit, not the busy processes): " + figures)
     assert error < MAX_ERROR, text
