@@ -175,7 +175,7 @@ def test_without_a_signal_the_guard_condition_goes_at_once(context):
 
 
 RUN_NODE_STUB = """
-import sys, threading
+import os, signal, sys, threading
 import rclpy
 from rclpy.node import Node
 from hosm_ros.nodes.spinning import run_node
@@ -185,7 +185,9 @@ class Stub(Node):
         super().__init__("run_node_stub", start_parameter_services=False)
 
     def run(self, executor):
-        if {signalled}:  # rclpy's signal thread, shutting the context down 0.2 s after the error
+        if {how!r} == "signal":  # noted, and rclpy's signal thread shuts the context down
+            os.kill(os.getpid(), signal.SIGINT)
+        elif {how!r} == "shutdown":  # the context going down 0.2 s after the error, no signal
             threading.Timer(0.2, rclpy.get_default_context().shutdown).start()
         raise RuntimeError("Unable to convert call argument '0' of type 'object' to Python object")
 
@@ -193,13 +195,14 @@ sys.exit(run_node("run_node_stub", Stub))
 """
 
 
-@pytest.mark.parametrize("signalled, status", [(True, 0), (False, 1)])
-def test_an_error_during_a_signal_s_shutdown_ends_the_run_and_any_other_fails_it(signalled, status):
-    """``run_node``: an error raised while a signal is shutting the context down (pybind11's
-    "Unable to convert call argument" from a take, KeyboardInterrupt pending inside it) is
-    the run's normal end once the context is down (exit 0); the same error with no
-    shutdown coming is a failure (exit 1, its traceback printed)."""
-    done = subprocess.run([sys.executable, "-c", RUN_NODE_STUB.format(signalled=signalled)], env=dict(os.environ),
+@pytest.mark.parametrize("how, status", [("signal", 0), ("none", 1), ("shutdown", 1)])
+def test_an_error_during_a_signal_s_shutdown_ends_the_run_and_any_other_fails_it(how, status):
+    """``run_node`` (``spinning.ended_by_signal``): an error raised as a SIGINT shuts the
+    context down (pybind11's "Unable to convert call argument" from a take, as once
+    with a KeyboardInterrupt pending inside it) is the run's normal end (exit 0); the same
+    error with no signal is a failure (exit 1, its traceback printed), even if the context
+    goes down meanwhile."""
+    done = subprocess.run([sys.executable, "-c", RUN_NODE_STUB.format(how=how)], env=dict(os.environ),
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == status, done.stderr
     assert ("Traceback" in done.stderr) == (status != 0), done.stderr

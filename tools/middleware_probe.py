@@ -32,17 +32,6 @@ reads every CPU's real-time time in the current period (``rt_rq .rt_time``) ever
 and each run prints the busiest CPU's most, against the budget (that thread's own reads,
 about 0.8 ms each, count in it too, the same in both cases).
 
-``exits``: rounds of a real-time ``plant_simulator`` (no controller) and an unconfigured
-``hardware_driver`` started together, stopped together with one SIGINT each after 2.5 s:
-each must exit with status 0 within 20 s. One that does not gets ``py-spy dump --native``
-(if ``py-spy`` is on the PATH) and then SIGABRT, whose faulthandler dump of the Python
-stacks goes to its log; the probe stops at the first such hang and prints both. (Seen
-2026-12-24: the driver hung at exit in native code, in ``release_state_machine``, once in
-217 rounds: Fast DDS's teardown spinning, bounded since by ``bounded_teardown``; and both
-nodes running on with their SIGINT lost, once in 45 rounds, the probe having been started
-as a background job of a script, so the nodes with SIGINT ignored until ``rclpy.init``:
-``hosm_ros.entry`` notes it from the start since; ``starts`` measures both.)
-
 ``starts``: rounds of a simulator and a driver started together, by their executables
 and by ``python -m`` their modules in turn, beside busy processes, each pair sent SIGINT
 at one random instant of its start (0.3-2.5 s, the same for both ways in a round);
@@ -51,7 +40,15 @@ non-interactive shell (``cmd &`` in a script) does. An executable notes the sign
 its first instant (``hosm_ros.entry``); a module run by ``python -m`` imports rclpy and
 the rest first, and there Python's KeyboardInterrupt can be dropped ("Exception ignored
 in: ... _get_module_lock ... cb"), or the ignored signal is simply ignored, and the node
-runs on with its stop lost. Printed: each way's outcomes.
+runs on with its stop lost. A node whose stop was lost gets ``py-spy dump --native`` (if
+``py-spy`` is on the PATH) and SIGABRT, whose faulthandler dump goes to its log; both are
+printed. ``--window 2.5 2.5 --via executables --busy 0``: the running loop's exit alone.
+(Seen 2026-12-24 in such exits: the driver hung in native code, in
+``release_state_machine``, once in 217 rounds: Fast DDS's teardown spinning, bounded since
+by ``bounded_teardown``; both nodes ran on with their SIGINT lost once in 45 rounds, the
+probe started as a background job of a script: the nodes had SIGINT ignored until
+``rclpy.init``, which ``hosm_ros.entry`` now notes from the start.) Printed: each way's
+outcomes.
 
 Printed per run and per case: answered in period, the command latency p99 and max (the
 simulator's count), the states the controller missed, the driver-side watchdog trips,
@@ -63,8 +60,8 @@ Run with the venv's interpreter, on a machine with nothing else running::
     .venv/bin/python tools/middleware_probe.py joiners [--rounds 2] [--duration 20]
     .venv/bin/python tools/middleware_probe.py rtlimit [--rounds 2] [--duration 6.05]
     .venv/bin/python tools/middleware_probe.py recorder [--rounds 3] [--duration 6.05] [--busy 2]
-    .venv/bin/python tools/middleware_probe.py exits [--rounds 200]
     .venv/bin/python tools/middleware_probe.py starts [--rounds 100] [--busy 2] [--seed 1] [--ignored]
+        [--window 0.3 2.5] [--via executables|modules|both]
 """
 
 import argparse
@@ -248,51 +245,6 @@ def run(profile: Path, duration: float, log: Path, join: bool = False, spinner: 
 
 
 EXIT_TIMEOUT = 20.0  # s for a node to exit after SIGINT (the tests' STOP_TIMEOUT)
-EXITS_RUN_TIME = 2.5  # s between the start and the SIGINT
-
-
-def exits(rounds: int) -> int:
-    """:data:`EXITS_RUN_TIME` s of a real-time simulator and an unconfigured driver, then one
-    SIGINT each, ``rounds`` times or until one does not exit in :data:`EXIT_TIMEOUT` s:
-    0 if every one exited with 0, else 1 (the hung one's stacks printed)."""
-    env = environment(PROFILE)
-    py_spy = shutil.which("py-spy")
-    with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
-        for k in range(rounds):
-            logs = {name: Path(tmp) / f"{name}.log" for name in ("plant_simulator", "hardware_driver")}
-            cmds = {"plant_simulator": [str(BIN / "plant_simulator"), "--ros-args", "-r", f"__node:=sim_exit{k}",
-                                        "-p", "wait_for_subscribers:=0"],
-                    "hardware_driver": [str(BIN / "hardware_driver"), "--ros-args",
-                                        "-r", f"__node:=drv_exit{k}", "-p", "autostart:=false"]}
-            procs = {name: subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=logs[name].open("w"),
-                                            stderr=subprocess.STDOUT, start_new_session=True)
-                     for name, cmd in cmds.items()}
-            time.sleep(EXITS_RUN_TIME)
-            for proc in procs.values():
-                proc.send_signal(signal.SIGINT)
-            codes, hung = {}, []
-            for name, proc in procs.items():
-                try:
-                    codes[name] = proc.wait(timeout=EXIT_TIMEOUT)
-                except subprocess.TimeoutExpired:
-                    codes[name] = "hung"
-                    stack = (subprocess.run([py_spy, "dump", "--native", "--pid", str(proc.pid)], capture_output=True,
-                                            text=True).stdout if py_spy else "(no py-spy on the PATH)")
-                    proc.send_signal(signal.SIGABRT)  # faulthandler: the Python stacks, to the log
-                    time.sleep(2.0)
-                    proc.kill()
-                    proc.wait()
-                    hung.append((name, stack))
-            print(f"round {k + 1}: {codes}", flush=True)
-            if hung or any(code != 0 for code in codes.values()):
-                for name, stack in hung:
-                    print(f"--- {name}: py-spy dump --native\n{stack}\n--- {name}: its log's end\n"
-                          f"{logs[name].read_text(errors='replace')[-4000:]}")
-                return 1
-    print(f"{rounds} rounds: every node exited with 0")
-    return 0
-
-
 STARTS_WINDOW = (0.3, 2.5)  # s after the start: from Python's first handler to the running loop
 VIAS = ("executable", "python -m")
 
@@ -306,17 +258,32 @@ def _start_argv(name: str, via: str, k: int) -> list[str]:
     return [*start, "--ros-args", "-r", f"__node:={name}_start{k}", "-p", param]
 
 
-def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
+def _stacks(proc: subprocess.Popen) -> str:
+    """The stacks of a node that did not stop: ``py-spy dump --native`` (if on the PATH),
+    then SIGABRT, whose faulthandler dump of the Python stacks goes to its log; killed."""
+    py_spy = shutil.which("py-spy")
+    stack = (subprocess.run([py_spy, "dump", "--native", "--pid", str(proc.pid)], capture_output=True,
+                            text=True).stdout if py_spy else "(no py-spy on the PATH)")
+    proc.send_signal(signal.SIGABRT)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=2.0)
+    proc.kill()
+    proc.wait()
+    return stack
+
+
+def starts(rounds: int, busy: int, seed: int, ignored: bool, window: tuple[float, float] = STARTS_WINDOW,
+           vias: tuple[str, ...] = VIAS) -> int:
     """``rounds`` rounds, beside ``busy`` busy processes: a simulator and a driver started
-    together, by each way in :data:`VIAS` in turn, each pair sent SIGINT at one random
-    instant of :data:`STARTS_WINDOW` (the same for both ways in a round; ``seed``). With
+    together, by each way of ``vias`` in turn, each pair sent SIGINT at one random instant
+    of ``window`` s after the start (the same for every way in a round; ``seed``). With
     ``ignored`` they start with SIGINT ignored, as the background jobs of a
     non-interactive shell do (POSIX: an asynchronous list without job control), else with
     its default action. Each process's outcome is counted: exit 0; killed by the signal
     (status -2: before any handler, or Python's exit after an uncaught KeyboardInterrupt,
     whose traceback is in the log); another status (a traceback, e.g. an import failed by
-    the KeyboardInterrupt); or its stop lost (still running :data:`EXIT_TIMEOUT` s on,
-    then killed). Logs with
+    the KeyboardInterrupt); or its stop lost (still running :data:`EXIT_TIMEOUT` s on:
+    its stacks printed, :func:`_stacks`). Logs with
     "Exception ignored" (a KeyboardInterrupt Python dropped) are counted too, and those of
     a teardown ended at :data:`~hosm_ros.nodes.spinning.TEARDOWN_TIMEOUT` (status 1, a
     middleware that spun in its teardown: ``bounded_teardown``). 0 if every process
@@ -328,12 +295,12 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
     start_as = signal.SIG_IGN if ignored else signal.SIG_DFL
     rng = random.Random(seed)
     outcomes = {via: {"exit 0": 0, "killed by the signal (-2)": 0, "another status": 0, "stop lost": 0,
-                      "'Exception ignored' logged": 0, "teardown ended at its bound": 0} for via in VIAS}
+                      "'Exception ignored' logged": 0, "teardown ended at its bound": 0} for via in vias}
     env = environment(PROFILE)
     with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp, BusyProcesses(busy):
         for k in range(rounds):
-            delay = rng.uniform(*STARTS_WINDOW)
-            for via in VIAS:
+            delay = rng.uniform(*window)
+            for via in vias:
                 logs = {name: Path(tmp) / f"{name}.log" for name in ("plant_simulator", "hardware_driver")}
                 previous = signal.signal(signal.SIGINT, start_as)
                 try:
@@ -346,13 +313,12 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
                 time.sleep(delay)
                 for proc in procs.values():
                     proc.send_signal(signal.SIGINT)
-                codes = {}
+                codes, stacks = {}, ""
                 for name, proc in procs.items():
                     try:
                         codes[name] = proc.wait(timeout=EXIT_TIMEOUT)
                     except subprocess.TimeoutExpired:
-                        proc.kill()
-                        proc.wait()
+                        stacks = f"--- py-spy dump --native\n{_stacks(proc)}\n"
                         codes[name] = "stop lost"
                     count = outcomes[via]
                     code = codes[name]
@@ -362,14 +328,14 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool) -> int:
                     count["'Exception ignored' logged"] += "Exception ignored" in text
                     count["teardown ended at its bound"] += f"Timeout (0:00:{TEARDOWN_TIMEOUT:02.0f})!" in text
                     if code not in (0, -signal.SIGINT):
-                        print(f"--- round {k + 1}, {via}, {name}: {code}; its log's end:\n{text[-1500:]}")
+                        print(f"--- round {k + 1}, {via}, {name}: {code}; {stacks}its log's end:\n{text[-4000:]}")
                 print(f"round {k + 1}, {via}: SIGINT {delay:.3f} s after the start: {codes}", flush=True)
-    print(f"{rounds} rounds beside {busy} busy processes, SIGINT {STARTS_WINDOW[0]}-{STARTS_WINDOW[1]} s after "
+    print(f"{rounds} rounds beside {busy} busy processes, SIGINT {window[0]}-{window[1]} s after "
           f"the start (seed {seed}), started with SIGINT {'ignored' if ignored else 'at its default'}; processes:")
-    for via in VIAS:
+    for via in vias:
         print(f"  by {via}: " + ", ".join(f"{what} {n}" for what, n in outcomes[via].items()))
-    bad = outcomes["executable"]
-    return 1 if bad["another status"] or bad["stop lost"] else 0
+    bad = outcomes.get("executable", {})
+    return 1 if bad.get("another status") or bad.get("stop lost") else 0
 
 
 def span(runs: list[dict], key: str, fmt: str) -> str:
@@ -418,8 +384,6 @@ def main(argv=None) -> int:
     rc.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
     rc.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
                                                         "(default 0; make bench's loaded runs: 2)")
-    ex = sub.add_parser("exits", help="a simulator and an unconfigured driver stopped together, until one hangs")
-    ex.add_argument("--rounds", type=int, default=200, help="rounds at most (default 200)")
     st = sub.add_parser("starts", help="a simulator and a driver sent SIGINT during their start, started by "
                                        "their executables and by python -m")
     st.add_argument("--rounds", type=int, default=100, help="rounds (default 100)")
@@ -427,11 +391,17 @@ def main(argv=None) -> int:
     st.add_argument("--seed", type=int, default=1, help="seed of the signals' instants (default 1)")
     st.add_argument("--ignored", action="store_true", help="start the nodes with SIGINT ignored, as a background "
                                                            "job of a non-interactive shell")
+    st.add_argument("--window", type=float, nargs=2, default=STARTS_WINDOW, metavar=("FROM", "TO"),
+                    help="s after the start between which the SIGINT comes (default %(default)s; 2.5 2.5: the "
+                    "running loop's exit)")
+    st.add_argument("--via", choices=("executables", "modules", "both"), default="both",
+                    help="how the nodes are started: their executables, python -m their modules, or both in turn "
+                    "(default)")
     a = ap.parse_args(argv)
-    if a.what == "exits":
-        return exits(a.rounds)
     if a.what == "starts":
-        return starts(a.rounds, a.busy, a.seed, a.ignored)
+        if not 0 <= a.window[0] <= a.window[1]:
+            ap.error(f"--window: FROM must be at least 0 and at most TO, got {a.window[0]} {a.window[1]}")
+        return starts(a.rounds, a.busy, a.seed, a.ignored, tuple(a.window), {"executables": VIAS[:1], "modules": VIAS[1:], "both": VIAS}[a.via])
     if a.what == "recorder":
         print(rt_limit_text(), flush=True)
         shipped = REPO / "config" / "realtime.yaml"

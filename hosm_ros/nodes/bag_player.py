@@ -110,8 +110,7 @@ from hosm_ros.bag.recover import BagFileError, check_bag_file
 from hosm_ros.core.errors import ParameterError
 from hosm_ros.diagnostics import OK, PERIOD, WARN, Diagnostics, Report, Window
 from hosm_ros.entry import note_signals
-from hosm_ros.nodes.spinning import (SIGNAL_SHUTDOWN_TIMEOUT, await_shutdown, init_rclpy, signalled_before_start,
-                                     teardown)
+from hosm_ros.nodes.spinning import ended_by_signal, init_rclpy, signalled_before_start, teardown
 from hosm_ros.ros_params import ParamSpec, declare, exit_on_help, format_values, unknown_overrides
 
 NODE_NAME = "bag_player"
@@ -609,9 +608,7 @@ def main(args=None):
     except ExternalShutdownException:
         pass  # SIGINT / SIGTERM: stopped by the user
     except Exception:
-        # A signal that shuts the context down while the player is being built or
-        # publishing can surface as an RCLError: the end of the run once the context is down.
-        if not (_received and await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT)):
+        if not ended_by_signal():  # an RCLError while the player is being built or publishing
             raise
     finally:
         teardown(node, logger, None if node is None else

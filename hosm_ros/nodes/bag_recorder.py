@@ -769,12 +769,10 @@ def main(args=None):
     except ExternalShutdownException:
         pass  # a signal: the normal end of a recording
     except BaseException:
-        # A signal that shuts the context down during a wait can surface as an
-        # RCLError from spin_once: still the normal end of a recording.
-        if not (_received and not rclpy.ok()):
-            if node is not None:
-                node.stop_reason = "exception"
-            raise  # after the finally clause has closed the file
+        # (No signal shuts this context down: rclpy's handlers are off, see above.)
+        if node is not None:
+            node.stop_reason = "exception"
+        raise  # after the finally clause has closed the file
     finally:
         try:
             if node is not None:

@@ -51,7 +51,7 @@ from hosm_ros.ros_params import ParamSpec
 from hosm_ros.scheduling import parse_cpu_list, rt_limit_text, set_realtime
 
 __all__ = ["FULL_TURN_PERIOD", "HotSubscriptions", "LoopLogger", "REALTIME_SPECS", "SERVICE_PERIOD", "SPIN_TIME", "apply_realtime",
-           "await_shutdown", "bounded_teardown", "check_realtime",
+           "await_shutdown", "bounded_teardown", "check_realtime", "ended_by_signal",
            "init_rclpy", "format_percentiles", "freeze_startup_objects", "parse_cpu_list",
            "run_node", "set_realtime", "set_stamp", "signalled_before_start", "teardown", "try_shutdown"]
 
@@ -404,9 +404,10 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     ``node.summary()`` (if it has one; a line or None).
 
     SIGINT and SIGTERM are noted (:func:`hosm_ros.entry.note_signals`, installed here if
-    the executable has not already), never raised: one that came before ``rclpy.init``
-    ends the run before the node is built; after it, rclpy's handler shuts the context
-    down and the node's wait raises ExternalShutdownException.
+    the executable has not already), never raised as KeyboardInterrupt: one that came
+    before ``rclpy.init`` ends the run before the node is built; after it, rclpy's handler
+    shuts the context down and the node's wait raises ExternalShutdownException (or
+    another error, :func:`ended_by_signal`).
 
     Exit status: 0 after SIGINT/SIGTERM (the normal way to stop a node) or the end of the run;
     2 for a :class:`~hosm_ros.core.errors.ParameterError` ("invalid parameter
@@ -439,13 +440,7 @@ def run_node(name: str, make, errors: dict | None = None, args=None) -> int:
     except ExternalShutdownException:
         pass
     except Exception:
-        # A signal that shuts the context down can surface as another error: an RCLError
-        # while the node is being built or from a take, raised before rclpy's signal
-        # thread has finished shutting the context down. (Before the signals were noted,
-        # a KeyboardInterrupt pending inside a pybind11 call came out as "RuntimeError:
-        # Unable to convert call argument" from a take: a simulator at SIGINT,
-        # 2026-12-23.) Such an error is the end of the run once the context is down.
-        if not await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT):
+        if not ended_by_signal():
             raise
     finally:
         if node is not None and hasattr(node, "close"):
@@ -520,6 +515,19 @@ def signalled_before_start(logger) -> bool:
     logger.info(f"{RECEIVED[0]} before the start: not started")
     try_shutdown()
     return True
+
+
+def ended_by_signal() -> bool:
+    """In a node's ``except Exception`` after its run: whether the error is the end of a run
+    a signal stopped. rclpy's signal thread shuts the context down after triggering the
+    wait's guard conditions, so a take or the building of a node can fail with an RCLError
+    before the shutdown is through: such an error, with SIGINT or SIGTERM noted and the
+    context down (waited for, at most :data:`SIGNAL_SHUTDOWN_TIMEOUT` s), ends the run
+    like :class:`~rclpy.executors.ExternalShutdownException`; any other is raised. (Before
+    the signals were noted, a KeyboardInterrupt pending inside a pybind11 call came out as
+    "RuntimeError: Unable to convert call argument" from a take: a simulator at SIGINT,
+    2026-12-23.)"""
+    return bool(RECEIVED) and await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT)
 
 
 def try_shutdown() -> None:
