@@ -298,7 +298,8 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # The periods closed: commands recorded per period of the tail's span, not per truth
     # sample recorded (the recorder, below the loop, loses both on a loaded machine: a run
     # at 52 % in period once counted 1.2 answers per recorded state, 2026-12-24).
-    answered = len({c.sample for c in commands if c.sample >= start}) / (tail[-1].sample - start + 1)
+    end = tail[-1].sample
+    answered = len({c.sample for c in commands if start <= c.sample <= end}) / (end - start + 1)
     errors = [abs(g.position - reference[stamp_ns(g.header.stamp)]) for g in tail if stamp_ns(g.header.stamp) in reference]
     print(f'after the restart: {100 * answered:.0f} % of the periods answered, max |error| '
           f'{max(errors, default=math.nan) * 1e3:.2f} mm from {RECOVERY:g} s after its first law output')

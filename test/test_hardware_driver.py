@@ -424,12 +424,16 @@ def stop_recorder_last(procs, recorder, bag):
     codes = stop_all([p for p in procs if p is not recorder])
     deadline = time.monotonic() + RECORDER_DRAIN
     size, since = -1, time.monotonic()
-    while time.monotonic() < deadline and recorder.proc.poll() is None:
+    while recorder.proc.poll() is None:
         now = time.monotonic()
         grown = bag.stat().st_size if bag.exists() else 0
         if grown != size:
             size, since = grown, now
         elif now - since >= RECORDER_QUIET:
+            break
+        if now > deadline:  # printed with the test's output: what it judges may lack the end
+            print(f'{recorder.name}: {bag.name} still growing ({size} bytes) {RECORDER_DRAIN:g} s after the '
+                  'others stopped')
             break
         time.sleep(0.02)
     return {**codes, recorder.name: recorder.stop()}
@@ -556,9 +560,9 @@ def _driver_run(tmp, env):
                                  tmp, env, stdout=True))
         rc = daq.wait(START_TIMEOUT + PLANT_DURATION * 5)
         assert rc == 0, daq.log
-        stop_recorder_last(procs, recorder, bag)
+        codes = stop_recorder_last(procs, recorder, bag)
     finally:
-        codes = stop_all(procs)  # (the statuses of the processes already stopped too)
+        stop_all(procs)
     assert codes['hardware_driver'] == 0, driver.log
     return {'bag': bag, 'tracking': _tracking(bag), 'daq': json.loads(daq.out.strip().splitlines()[-1]),
             'driver': driver_summary(driver.log), 'log': driver.log}

@@ -37,14 +37,16 @@ RUN_TIMEOUT = 120  # s, bring-up included
 ANSWERED = 0.8  # share of the samples with a recorded answer (test_graph.py's bound alone)
 MAX_ERROR = 5e-3  # m, loose: the loop runs on a general-purpose kernel (test_graph.py's, its plant too)
 LOOP_PRIORITY = 40  # config/realtime.yaml's
-# Commands in period (the simulator's count) below which tracking is not judged: the loop
-# was held up by something the test did not start (other real-time work on the machine,
-# the host), as test_graph.py judges it.
+# A tracking error past MAX_ERROR is excused (a skip, not a pass) only where the loop
+# was held up by something the test did not start, and its own code says it was not the
+# cause (no node logged a slow turn, "took N ms in the loop's thread": HotSubscriptions
+# times its in-loop callbacks): commands in period (the simulator's count) below
+# IN_PERIOD, as test_graph.py judges it, or the simulator's process stopped for more
+# than OWN_STALLS s in all (its own stalls: normal-priority load cannot stop a
+# SCHED_FIFO 40 thread; the host or the kernel's real-time limit can, and the plant runs
+# on the held command meanwhile: a 52.5 ms stop once took the error past MAX_ERROR,
+# 2026-12-24).
 IN_PERIOD = 0.9
-# s the simulator's process was stopped in all (its own stalls) above which tracking is not
-# judged either: normal-priority load cannot stop a SCHED_FIFO 40 thread, the host or the
-# kernel's real-time limit can, and the plant runs on the held command meanwhile (a 52.5 ms
-# stop once took the error past MAX_ERROR, 2026-12-24)
 OWN_STALLS = 0.020
 
 pytestmark = pytest.mark.slow
@@ -93,13 +95,13 @@ def test_graph_runs_and_tracks_beside_busy_processes(tmp_path, ros_env):
     print(f"\n{figures}\n{summary[-1] if summary else text}")
     assert answered >= ANSWERED, text
     in_period = re.search(r"answered in period \d+ \(([0-9.]+) %\)", summary[-1] if summary else "")
-    assert in_period, text
-    if float(in_period.group(1)) < 100 * IN_PERIOD:
-        pytest.skip(f"the loop was held up by other real-time work here ({in_period.group(1)} % in period): "
-                    + figures)
-    stalled = re.search(r"own stalls \d+ \(([0-9.]+) ms\)", summary[-1])
-    assert stalled, summary[-1]
-    if float(stalled.group(1)) > 1e3 * OWN_STALLS:
-        pytest.skip(f"the simulator's process was stopped for {stalled.group(1)} ms in all (the host or the "
-                    f"kernel's real-time limit, not the busy processes): " + figures)
+    stalled = re.search(r"own stalls \d+ \(([0-9.]+) ms\)", summary[-1] if summary else "")
+    assert in_period and stalled, text
+    if error >= MAX_ERROR and not re.search(r"took [0-9.]+ ms in the loop's thread", text):
+        if float(in_period.group(1)) < 100 * IN_PERIOD:
+            pytest.skip(f"the loop was held up by other real-time work here ({in_period.group(1)} % in period): "
+                        + figures)
+        if float(stalled.group(1)) > 1e3 * OWN_STALLS:
+            pytest.skip(f"the simulator's process was stopped for {stalled.group(1)} ms in all (the host or the "
+                        f"kernel's real-time limit, not the busy processes): " + figures)
     assert error < MAX_ERROR, text

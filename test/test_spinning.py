@@ -175,7 +175,7 @@ def test_without_a_signal_the_guard_condition_goes_at_once(context):
 
 
 RUN_NODE_STUB = """
-import os, signal, sys, threading
+import os, signal, sys
 import rclpy
 from rclpy.node import Node
 from hosm_ros.nodes.spinning import run_node
@@ -187,8 +187,8 @@ class Stub(Node):
     def run(self, executor):
         if {how!r} == "signal":  # noted, and rclpy's signal thread shuts the context down
             os.kill(os.getpid(), signal.SIGINT)
-        elif {how!r} == "shutdown":  # the context going down 0.2 s after the error, no signal
-            threading.Timer(0.2, rclpy.get_default_context().shutdown).start()
+        elif {how!r} == "shutdown":  # the context down, no signal
+            rclpy.get_default_context().shutdown()
         raise RuntimeError("Unable to convert call argument '0' of type 'object' to Python object")
 
 sys.exit(run_node("run_node_stub", Stub))
@@ -200,8 +200,8 @@ def test_an_error_during_a_signal_s_shutdown_ends_the_run_and_any_other_fails_it
     """``run_node`` (``spinning.ended_by_signal``): an error raised as a SIGINT shuts the
     context down (pybind11's "Unable to convert call argument" from a take, as once
     with a KeyboardInterrupt pending inside it) is the run's normal end (exit 0); the same
-    error with no signal is a failure (exit 1, its traceback printed), even if the context
-    goes down meanwhile."""
+    error with no signal is a failure (exit 1, its traceback printed), even with the context
+    down."""
     done = subprocess.run([sys.executable, "-c", RUN_NODE_STUB.format(how=how)], env=dict(os.environ),
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == status, done.stderr

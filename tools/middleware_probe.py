@@ -286,8 +286,10 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool, window: tuple[float
     its stacks printed, :func:`_stacks`). Logs with
     "Exception ignored" (a KeyboardInterrupt Python dropped) are counted too, and those of
     a teardown ended at :data:`~hosm_ros.nodes.spinning.TEARDOWN_TIMEOUT` (status 1, a
-    middleware that spun in its teardown: ``bounded_teardown``). 0 if every process
-    started by its executable exited with 0 or -2, else 1."""
+    middleware that spun in its teardown: ``bounded_teardown``). 1 if a process started
+    by its executable exited otherwise than with 0 (or -2 with a window that begins before
+    :data:`STARTS_WINDOW`'s 0.3 s: Python's own start, before any handler of ours), else 0;
+    the modules' outcomes are figures, not judged."""
     from hosm_ros.nodes.spinning import TEARDOWN_TIMEOUT  # rclpy, for this subcommand alone
 
     # The children inherit an ignored SIGINT across exec, a handler as the default action:
@@ -313,8 +315,9 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool, window: tuple[float
                 time.sleep(delay)
                 for proc in procs.values():
                     proc.send_signal(signal.SIGINT)
-                codes, stacks = {}, ""
+                codes = {}
                 for name, proc in procs.items():
+                    stacks = ""
                     try:
                         codes[name] = proc.wait(timeout=EXIT_TIMEOUT)
                     except subprocess.TimeoutExpired:
@@ -327,7 +330,7 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool, window: tuple[float
                     text = logs[name].read_text(errors="replace")
                     count["'Exception ignored' logged"] += "Exception ignored" in text
                     count["teardown ended at its bound"] += f"Timeout (0:00:{TEARDOWN_TIMEOUT:02.0f})!" in text
-                    if code not in (0, -signal.SIGINT):
+                    if code not in (0, -signal.SIGINT) or (code != 0 and via == "executable"):
                         print(f"--- round {k + 1}, {via}, {name}: {code}; {stacks}its log's end:\n{text[-4000:]}")
                 print(f"round {k + 1}, {via}: SIGINT {delay:.3f} s after the start: {codes}", flush=True)
     print(f"{rounds} rounds beside {busy} busy processes, SIGINT {window[0]}-{window[1]} s after "
@@ -335,7 +338,8 @@ def starts(rounds: int, busy: int, seed: int, ignored: bool, window: tuple[float
     for via in vias:
         print(f"  by {via}: " + ", ".join(f"{what} {n}" for what, n in outcomes[via].items()))
     bad = outcomes.get("executable", {})
-    return 1 if bad.get("another status") or bad.get("stop lost") else 0
+    killed = bad.get("killed by the signal (-2)") if window[0] >= STARTS_WINDOW[0] else 0
+    return 1 if bad.get("another status") or bad.get("stop lost") or killed else 0
 
 
 def span(runs: list[dict], key: str, fmt: str) -> str:

@@ -776,7 +776,7 @@ def main(args=None):
     finally:
         try:
             if node is not None:
-                if _received and node.write_error is None:
+                if _received and node.stop_reason == "shutdown":  # not a failed write, nor an exception
                     node.stop_reason = _received[0]
                 node.close(logger)  # first: the recording complete, whatever comes next
                 if node.write_error is not None:

@@ -503,8 +503,8 @@ class Controller(LifecycleNode):
             out = self.core.update(self._law_time(stamp_ns), state, ref)
             if not _finite(out.u_p, out.u_n):
                 out, fault, problem = None, ControllerStatus.FAULT_INVALID_OUTPUT, "non-finite control"
-        self._drop_before(stamp_ns - self.period_ns)
         self._publish(state, out, fault, start)
+        self._drop_before(stamp_ns - self.period_ns)  # after the command: 7.5 us of its latency at p50
         if problem is not None:
             self._warn("safe", lambda: f"safe command for sample {state.sample}: {problem}")
 

@@ -491,8 +491,9 @@ def bounded_teardown():
     blocked in ``MyRTPSParticipantListener::onReaderDiscovery`` (gdb), 15 s and more, one
     node exit of 800 stopped during their start beside busy processes (a hand-run variant
     of ``tools/middleware_probe.py starts``, which counts such exits); before, the driver in
-    ``release_state_machine``'s fini (217 rounds of ``exits``) and a simulator in ``make
-    test``, its log ending before its summary.
+    ``release_state_machine``'s fini (in 217 rounds of the probe's former ``exits``, now
+    ``starts --window 2.5 2.5``) and a simulator in ``make test``, its log ending before
+    its summary.
 
     The thread also leaves SCHED_FIFO first (the others keep theirs): spinning at the
     loop's priority it would hold up the other real-time work of its CPU, the peers'
