@@ -303,6 +303,51 @@ def test_exception_in_a_callback_still_leaves_a_valid_file(node, tmp_path):
     assert read_metadata(path)['hosm_ros_recording']['stop'] == 'exception'
 
 
+QUEUED_AT_STOP = 900  # more than one drain takes (DRAIN_MAX), less than the queue keeps (queue_depth)
+DRAIN_STUB = """
+import sys, time
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from hosm_ros_msgs.msg import ActuatorState
+from hosm_ros import qos
+from hosm_ros.nodes import bag_recorder as r
+
+rclpy.init(args=["--ros-args", "-p", "path:={path}", "-p", "topics:=[/drain/state]"])
+publisher = rclpy.create_node("drain_publisher")
+pub = publisher.create_publisher(ActuatorState, "/drain/state", qos.STATE)
+recorder = r.BagRecorder()
+executor = SingleThreadedExecutor()
+executor.add_node(recorder)
+deadline = time.monotonic() + 20
+while not (pub.get_subscription_count() and recorder.count_publishers("/drain/state")) \\
+        or "/drain/state" not in recorder._stats:
+    assert time.monotonic() < deadline, "the recorder did not subscribe"
+    executor.spin_once(timeout_sec=0.05)
+time.sleep(0.5)  # the match both ways
+for k in range({n}):
+    pub.publish(ActuatorState(sample=k))
+time.sleep(0.5)  # in the recorder's queue (this process: delivered at the publish)
+r.spin_batched(executor, recorder, ["SIGINT"])  # stopped before its first wait
+recorder.close()
+"""
+
+
+def test_a_stop_records_every_message_already_queued(tmp_path):
+    """At a stop the recorder empties its queues, not one drain's worth: a recorder behind
+    the loop holds up to ``queue_depth`` messages per topic that the middleware delivered
+    before the stop (one drain took :data:`~hosm_ros.nodes.bag_recorder.DRAIN_MAX`, 500,
+    and lost the rest). Counted back with the mcap library."""
+    from hosm_ros.nodes.bag_recorder import DRAIN_MAX
+    path = tmp_path / 'drain.mcap'
+    assert DRAIN_MAX < QUEUED_AT_STOP < 1000  # the recorder's default queue_depth
+    done = subprocess.run([sys.executable, '-c', DRAIN_STUB.format(path=path, n=QUEUED_AT_STOP)],
+                          env=dict(os.environ), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    _, messages = read_with_mcap(path)
+    samples = [decoded.sample for _, decoded in messages['/drain/state']]
+    assert samples == list(range(QUEUED_AT_STOP)), (len(samples), samples[:3], samples[-3:])
+
+
 def test_sigkill_leaves_the_closed_chunks_readable(node, tmp_path):
     recorder = Recorder(tmp_path, '-p', 'topics:=[/actuator/state]')
     pub = node.create_publisher(ActuatorState, '/actuator/state', qos.STATE)

@@ -86,8 +86,10 @@ Diagnostics
 Stopping
     SIGINT and SIGTERM: small Python handlers note which signal came (rclpy installs
     none), so no ``KeyboardInterrupt`` can cut a callback in half; the loop stops
-    within one wait (25 ms, the chunk timer), the file is closed with its summary
-    while the node and the middleware still run, and only then is the node
+    within one wait (25 ms, the chunk timer), what the middleware has delivered is
+    recorded (every queue emptied, within ``STOP_DRAIN``, 2 s: a recorder behind a
+    loaded loop holds up to ``queue_depth`` messages a topic), the file is closed with
+    its summary while the node and the middleware still run, and only then is the node
     destroyed; exit status 0. (With rclpy's own handlers the context went down
     first and the node was destroyed before the file was closed: once, in a full
     test run, a recorder given SIGINT never logged its close and was killed 20 s
@@ -159,6 +161,10 @@ GRAPH_PERIOD = 0.1
 STATUS_PERIOD = 5.0  # s, steady clock: one status line (never per message)
 RECORDING_METADATA = "hosm_ros_recording"  # MCAP metadata record with the counts
 DRAIN_MAX = 500  # messages a callback takes from its queue after the one it was given
+# s at most for the last drain after a stop, which empties every queue: a recorder behind
+# the loop (below its priority, on a loaded machine) holds up to queue_depth messages per
+# topic that the middleware has delivered, and one drain took DRAIN_MAX of them
+STOP_DRAIN = 2.0
 # s, pause of the spin loop after each batch: the messages of every topic queue up
 # meanwhile and are taken in one go (see spin_batched).
 BATCH_PAUSE = 0.005
@@ -356,16 +362,17 @@ class _TopicStats:
 def _batch(subscription, msg_type, record):
     """``(on_message, drain)`` of a raw subscription: ``drain()`` records (``record(data,
     info)``) what the subscription (``subscription()``) holds, up to :data:`DRAIN_MAX`,
-    without a wait; ``on_message`` records the message the executor hands over, then
-    drains."""
-    def drain():
+    without a wait, and returns how many; ``on_message`` records the message the executor
+    hands over, then drains."""
+    def drain() -> int:
         handle = subscription().handle
         with handle:
-            for _ in range(DRAIN_MAX):
+            for n in range(DRAIN_MAX):
                 taken = handle.take_message(msg_type, True)
                 if taken is None:
-                    break
+                    return n
                 record(*taken)
+        return DRAIN_MAX
 
     def on_message(data, info):
         record(data, info)
@@ -614,11 +621,11 @@ class BagRecorder(Node):
         self._drains.append(drain)
         self._sim_clock.refresh = drain
 
-    def drain(self) -> None:
+    def drain(self) -> int:
         """Record what every subscription holds (up to :data:`DRAIN_MAX` each), without a
-        wait: about 3 us per topic when empty, against ~0.1 ms for an executor wait."""
-        for drain in self._drains:
-            drain()
+        wait: about 3 us per topic when empty, against ~0.1 ms for an executor wait.
+        Returns the messages recorded."""
+        return sum(drain() for drain in self._drains)
 
     # -- status and end ----------------------------------------------------------------
     def _report(self) -> Report:
@@ -723,7 +730,8 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
     in the middleware (the subscriptions keep ``queue_depth``; the publishers'
     history is released as soon as the middleware has the sample): one wait per
     batch of every topic. A signal is seen within one wait: the chunk timer's period
-    at most.
+    at most. Then every queue is emptied (within :data:`STOP_DRAIN` s): what the
+    middleware delivered before the stop is recorded.
     """
     context = executor.context
     pause = node.batch_pause
@@ -733,7 +741,9 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
             node.drain()
             time.sleep(pause)
     if context.ok():
-        node.drain()  # what queued during the last pause
+        deadline = time.monotonic() + STOP_DRAIN
+        while node.drain() and time.monotonic() < deadline:
+            pass
 
 
 def main(args=None):
