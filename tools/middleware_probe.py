@@ -32,6 +32,11 @@ reads every CPU's real-time time in the current period (``rt_rq .rt_time``) ever
 and each run prints the busiest CPU's most, against the budget (that thread's own reads,
 about 0.8 ms each, count in it too, the same in both cases).
 
+``pinning``: interleaved real-time runs with a bag, on the shipped overlay (every node on
+any CPU) and on one that splits the loop over two CPUs with ``cpu_affinity`` (the
+simulator and the reference on CPU 0, the controller and the recorder on CPU 1), the
+CPUs' real-time time read as for ``recorder``.
+
 ``starts``: rounds of a simulator and a driver started together, by their executables
 and by ``python -m`` their modules in turn, beside busy processes, each pair sent SIGINT
 at one random instant of its start (0.3-2.5 s, the same for both ways in a round);
@@ -60,6 +65,7 @@ Run with the venv's interpreter, on a machine with nothing else running::
     .venv/bin/python tools/middleware_probe.py joiners [--rounds 2] [--duration 20]
     .venv/bin/python tools/middleware_probe.py rtlimit [--rounds 2] [--duration 6.05]
     .venv/bin/python tools/middleware_probe.py recorder [--rounds 3] [--duration 6.05] [--busy 2]
+    .venv/bin/python tools/middleware_probe.py pinning [--rounds 3] [--duration 6.05] [--busy 0]
     .venv/bin/python tools/middleware_probe.py starts [--rounds 100] [--busy 2] [--seed 1] [--ignored]
         [--window 0.3 2.5] [--via executables|modules|both]
 """
@@ -96,6 +102,8 @@ SIM = re.compile(r"\[plant_simulator\].*summary: .*?answered in period \d+ \(([0
                  r"watchdog timeouts (\d+).*?own stalls (\d+) \(([0-9.]+) ms\).*?"
                  r"command latency p50 [0-9.]+ / p99 ([0-9.]+) / max ([0-9.]+)")
 SPINNER_PRIORITY = 10  # SCHED_FIFO priority of rtlimit's spinner: below the recorder's 20 (config/realtime.yaml)
+# pinning's split of the graph over two CPUs: each side of the loop with one of the two below it
+PINNED = {"plant_simulator": "0", "reference": "0", "controller": "1", "bag_recorder": "1"}
 RECORDED = re.compile(r"\[bag_recorder\].*/actuator/state: (\d+) messages")
 CONTROLLER = re.compile(r"\[controller\].*summary: .*?missed state samples (\d+)")
 
@@ -388,6 +396,12 @@ def main(argv=None) -> int:
     rc.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
     rc.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
                                                         "(default 0; make bench's loaded runs: 2)")
+    pn = sub.add_parser("pinning", help="the shipped overlay (any CPU) against the loop split over two CPUs "
+                                         "by cpu_affinity, with a bag")
+    pn.add_argument("--rounds", type=int, default=3, help="runs per case (default 3)")
+    pn.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
+    pn.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
+                                                        "(default 0)")
     st = sub.add_parser("starts", help="a simulator and a driver sent SIGINT during their start, started by "
                                        "their executables and by python -m")
     st.add_argument("--rounds", type=int, default=100, help="rounds (default 100)")
@@ -406,17 +420,23 @@ def main(argv=None) -> int:
         if not 0 <= a.window[0] <= a.window[1]:
             ap.error(f"--window: FROM must be at least 0 and at most TO, got {a.window[0]} {a.window[1]}")
         return starts(a.rounds, a.busy, a.seed, a.ignored, tuple(a.window), {"executables": VIAS[:1], "modules": VIAS[1:], "both": VIAS}[a.via])
-    if a.what == "recorder":
+    if a.what in ("recorder", "pinning"):
         print(rt_limit_text(), flush=True)
         shipped = REPO / "config" / "realtime.yaml"
+        shipped_case, case, changes = {
+            "recorder": ("recorder at SCHED_FIFO 20 (shipped)", "recorder at niceness -10",
+                         {"bag_recorder": {"realtime_priority": 0, "nice": -10}}),
+            "pinning": ("any CPU (shipped)", "the simulator and the reference on CPU 0, the controller and the "
+                        "recorder on CPU 1", {node: {"cpu_affinity": cpu} for node, cpu in PINNED.items()}),
+        }[a.what]
         with tempfile.TemporaryDirectory(prefix="middleware_probe-") as tmp:
-            nice = Path(tmp) / "recorder-nice.yaml"
+            variant = Path(tmp) / f"{a.what}.yaml"
             overlay = yaml.safe_load(shipped.read_text())
-            overlay["bag_recorder"]["ros__parameters"].update(realtime_priority=0, nice=-10)
-            nice.write_text(yaml.safe_dump(overlay))
+            for node, values in changes.items():
+                overlay[node]["ros__parameters"].update(values)
+            variant.write_text(yaml.safe_dump(overlay))
             common = {"profile": PROFILE, "duration": a.duration, "busy": a.busy}
-            compare({"recorder at SCHED_FIFO 20 (shipped)": {**common, "overlay": shipped},
-                     "recorder at niceness -10": {**common, "overlay": nice}}, a.rounds)
+            compare({shipped_case: {**common, "overlay": shipped}, case: {**common, "overlay": variant}}, a.rounds)
     elif a.what == "rtlimit":
         print(rt_limit_text(), flush=True)
         compare({"alone": {"profile": PROFILE, "duration": a.duration},
