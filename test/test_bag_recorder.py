@@ -1,4 +1,5 @@
-"""The ``bag_recorder`` node as a process, fed by real publishers in this test process.
+"""The ``bag_recorder`` node as a process, fed by real publishers in this test process
+(one case runs it in a process of its own making: its stop's drain).
 
 Each recorder runs as ``.venv/bin/bag_recorder`` with the environment conftest.py set
 (LOCALHOST discovery, a domain of this run). The test publishes only after the
@@ -308,13 +309,16 @@ DRAIN_STUB = """
 import sys, time
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from hosm_ros_msgs.msg import ActuatorState
-from hosm_ros import qos
 from hosm_ros.nodes import bag_recorder as r
+from hosm_ros.nodes.spinning import bounded_teardown
 
 rclpy.init(args=["--ros-args", "-p", "path:={path}", "-p", "topics:=[/drain/state]"])
 publisher = rclpy.create_node("drain_publisher")
-pub = publisher.create_publisher(ActuatorState, "/drain/state", qos.STATE)
+# a history for all of them: nothing relies on the in-process delivery at the publish
+pub = publisher.create_publisher(ActuatorState, "/drain/state",
+                                 QoSProfile(depth={n}, reliability=ReliabilityPolicy.RELIABLE))
 recorder = r.BagRecorder()
 executor = SingleThreadedExecutor()
 executor.add_node(recorder)
@@ -329,6 +333,10 @@ for k in range({n}):
 time.sleep(0.5)  # in the recorder's queue (this process: delivered at the publish)
 r.spin_batched(executor, recorder, ["SIGINT"])  # stopped before its first wait
 recorder.close()
+with bounded_teardown():
+    recorder.destroy_node()
+    publisher.destroy_node()
+    rclpy.try_shutdown()
 """
 
 
@@ -337,9 +345,9 @@ def test_a_stop_records_every_message_already_queued(tmp_path):
     the loop holds up to ``queue_depth`` messages per topic that the middleware delivered
     before the stop (one drain took :data:`~hosm_ros.nodes.bag_recorder.DRAIN_MAX`, 500,
     and lost the rest). Counted back with the mcap library."""
-    from hosm_ros.nodes.bag_recorder import DRAIN_MAX
+    from hosm_ros.nodes.bag_recorder import DRAIN_MAX, SPECS
     path = tmp_path / 'drain.mcap'
-    assert DRAIN_MAX < QUEUED_AT_STOP < 1000  # the recorder's default queue_depth
+    assert DRAIN_MAX < QUEUED_AT_STOP < next(spec.default for spec in SPECS if spec.name == 'queue_depth')
     done = subprocess.run([sys.executable, '-c', DRAIN_STUB.format(path=path, n=QUEUED_AT_STOP)],
                           env=dict(os.environ), capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr

@@ -381,27 +381,23 @@ def compare(cases: dict, rounds: int) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
-    hb = sub.add_parser("heartbeat", help="Fast DDS's 3 s writer heartbeat against the shipped 100 ms")
-    hb.add_argument("--rounds", type=int, default=3, help="runs per profile (default 3)")
-    hb.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
-    jo = sub.add_parser("joiners", help="the graph alone against the graph beside ros2 param get calls")
-    jo.add_argument("--rounds", type=int, default=2, help="runs per case (default 2)")
-    jo.add_argument("--duration", type=float, default=20.0, help="s of each run (default 20)")
-    rl = sub.add_parser("rtlimit", help="the graph alone against the graph beside a spinner at SCHED_FIFO "
-                                        f"{SPINNER_PRIORITY} and at normal priority, pinned to the last CPU")
-    rl.add_argument("--rounds", type=int, default=2, help="runs per case (default 2)")
-    rl.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
-    rc = sub.add_parser("recorder", help="the recorder at SCHED_FIFO 20 (shipped) against niceness -10, with a bag")
-    rc.add_argument("--rounds", type=int, default=3, help="runs per case (default 3)")
-    rc.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
-    rc.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
-                                                        "(default 0; make bench's loaded runs: 2)")
-    pn = sub.add_parser("pinning", help="the shipped overlay (any CPU) against the loop split over two CPUs "
-                                         "by cpu_affinity, with a bag")
-    pn.add_argument("--rounds", type=int, default=3, help="runs per case (default 3)")
-    pn.add_argument("--duration", type=float, default=6.05, help="s of each run (default 6.05, one Figure 2 cycle)")
-    pn.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
-                                                        "(default 0)")
+    def comparison(name: str, text: str, rounds: int, duration: float = 6.05, busy: bool = False) -> None:
+        """A subcommand of interleaved runs: --rounds, --duration (and --busy)."""
+        p = sub.add_parser(name, help=text)
+        p.add_argument("--rounds", type=int, default=rounds, help=f"runs per case (default {rounds})")
+        p.add_argument("--duration", type=float, default=duration, help=f"s of each run (default {duration:g}"
+                       + (", one Figure 2 cycle)" if duration == 6.05 else ")"))
+        if busy:
+            p.add_argument("--busy", type=int, default=0, help="busy processes at normal priority beside each run "
+                                                               "(default 0; make bench's loaded runs: 2)")
+
+    comparison("heartbeat", "Fast DDS's 3 s writer heartbeat against the shipped 100 ms", 3)
+    comparison("joiners", "the graph alone against the graph beside ros2 param get calls", 2, 20.0)
+    comparison("rtlimit", f"the graph alone against the graph beside a spinner at SCHED_FIFO {SPINNER_PRIORITY} "
+                          "and at normal priority, pinned to the last CPU", 2)
+    comparison("recorder", "the recorder at SCHED_FIFO 20 (shipped) against niceness -10, with a bag", 3, busy=True)
+    comparison("pinning", "the shipped overlay (any CPU) against the loop split over two CPUs by cpu_affinity, "
+                          "with a bag", 3, busy=True)
     st = sub.add_parser("starts", help="a simulator and a driver sent SIGINT during their start, started by "
                                        "their executables and by python -m")
     st.add_argument("--rounds", type=int, default=100, help="rounds (default 100)")

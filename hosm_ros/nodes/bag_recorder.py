@@ -86,9 +86,9 @@ Diagnostics
 Stopping
     SIGINT and SIGTERM: small Python handlers note which signal came (rclpy installs
     none), so no ``KeyboardInterrupt`` can cut a callback in half; the loop stops
-    within one wait (25 ms, the chunk timer), what the middleware has delivered is
-    recorded (every queue emptied, within ``STOP_DRAIN``, 2 s: a recorder behind a
-    loaded loop holds up to ``queue_depth`` messages a topic), the file is closed with
+    within one wait (25 ms, the chunk timer), what is queued is recorded (until a pass
+    finds every queue empty, at most ``STOP_DRAIN``, 2 s: a recorder behind a loaded
+    loop holds up to ``queue_depth`` messages a topic), the file is closed with
     its summary while the node and the middleware still run, and only then is the node
     destroyed; exit status 0. (With rclpy's own handlers the context went down
     first and the node was destroyed before the file was closed: once, in a full
@@ -365,7 +365,10 @@ def _batch(subscription, msg_type, record):
     without a wait, and returns how many; ``on_message`` records the message the executor
     hands over, then drains."""
     def drain() -> int:
-        handle = subscription().handle
+        sub = subscription()
+        if sub is None:  # not subscribed yet
+            return 0
+        handle = sub.handle
         with handle:
             for n in range(DRAIN_MAX):
                 taken = handle.take_message(msg_type, True)
@@ -730,8 +733,8 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
     in the middleware (the subscriptions keep ``queue_depth``; the publishers'
     history is released as soon as the middleware has the sample): one wait per
     batch of every topic. A signal is seen within one wait: the chunk timer's period
-    at most. Then every queue is emptied (within :data:`STOP_DRAIN` s): what the
-    middleware delivered before the stop is recorded.
+    at most. Then what is queued is recorded, until a pass finds every queue empty (at
+    most :data:`STOP_DRAIN` s, then a warning).
     """
     context = executor.context
     pause = node.batch_pause
@@ -742,8 +745,11 @@ def spin_batched(executor: SingleThreadedExecutor, node: "BagRecorder", stop: li
             time.sleep(pause)
     if context.ok():
         deadline = time.monotonic() + STOP_DRAIN
-        while node.drain() and time.monotonic() < deadline:
-            pass
+        while taken := node.drain():
+            if time.monotonic() > deadline:
+                node.get_logger().warning(f"stopping: messages still coming after {STOP_DRAIN:g} s of "
+                                          f"draining ({taken} in the last pass); the rest is not recorded")
+                break
 
 
 def main(args=None):
@@ -770,7 +776,7 @@ def main(args=None):
     except ParameterError as exc:
         logger.error(f"invalid parameter {exc}")
         status = 2
-    except BagWriteError as exc:  # from a callback or a timer: the disk is full
+    except BagWriteError as exc:  # from a callback, a timer or the stop's drain: the disk is full
         if node is not None:
             node.fail(exc, logger)
         else:  # while subscribing to the first topics
