@@ -269,6 +269,19 @@ def realtime_settings(path: Path, loop_priority: int | None = None) -> dict[str,
     return out
 
 
+def board_watchdog_problem(seconds: float, fake_board: bool, fake_board_how: str) -> str | None:
+    """Why ``seconds`` is no board watchdog for the graph, or None (``hosm-bringup
+    --board-watchdog`` and the launch file's ``board_watchdog``): a finite number of
+    seconds >= 0 (0: none), and only for ``fake_daq`` (``fake_board``; started by
+    ``fake_board_how``), whose ``--watchdog`` models a board's own: a real board's is
+    set on the board."""
+    if not (math.isfinite(seconds) and seconds >= 0):
+        return f"must be a finite number >= 0 s (0: none), got {seconds!r}"
+    if seconds and not fake_board:
+        return f"is fake_daq's ({fake_board_how}); a real board's watchdog is set on the board"
+    return None
+
+
 def loop_subscriptions(record: bool) -> str:
     """The simulator's ``wait_for_subscriptions`` for the graph of the simulator path (the
     controller and the reference, and the recorder if ``record``): their subscriptions of
@@ -347,11 +360,9 @@ class Bringup:
                                              "keeps the wall clock")
         if args.daq is not None and not self.hardware:
             raise ParameterError("--daq", "a board is for --driver hardware")
-        if not (math.isfinite(args.board_watchdog) and args.board_watchdog >= 0):
-            raise ParameterError("--board-watchdog", f"must be >= 0 s, got {args.board_watchdog}")
-        if args.board_watchdog and args.daq is None:
-            raise ParameterError("--board-watchdog", "is fake_daq's (--driver hardware --daq fake); a real board's "
-                                                     "watchdog is set on the board")
+        problem = board_watchdog_problem(args.board_watchdog, args.daq is not None, "--driver hardware --daq fake")
+        if problem:
+            raise ParameterError("--board-watchdog", problem)
         if self.hardware and args.daq is None and (args.seed is not None or args.mass is not None
                                                    or args.plant is not None):
             raise ParameterError("--seed/--mass/--plant", "set the simulated plant: with a real board (no --daq "

@@ -42,7 +42,7 @@ from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
-from hosm_ros.bringup import REALTIME_NODES, loop_subscriptions
+from hosm_ros.bringup import REALTIME_NODES, board_watchdog_problem, loop_subscriptions
 
 
 def _may_set_fifo(priority: int) -> bool:
@@ -64,11 +64,9 @@ def _graph(context):
         board_watchdog = float(value["board_watchdog"])
     except ValueError:
         board_watchdog = math.nan
-    if not (math.isfinite(board_watchdog) and board_watchdog >= 0):
-        raise ValueError(f"board_watchdog:={value['board_watchdog']}: s, a finite number >= 0 (0: none)")
-    if board_watchdog and not (hardware and value["daq"] == "fake"):
-        raise ValueError(f"board_watchdog:={value['board_watchdog']} is fake_daq's (driver:=hardware daq:=fake); "
-                         "a real board's watchdog is set on the board")
+    problem = board_watchdog_problem(board_watchdog, hardware and value["daq"] == "fake", "driver:=hardware daq:=fake")
+    if problem:
+        raise ValueError(f"board_watchdog:={value['board_watchdog']} {problem}")
     record = value["record"] == "true"
     params = value["params"]
     with open(value["realtime"]) as f:
