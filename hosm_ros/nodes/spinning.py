@@ -460,8 +460,8 @@ def teardown(node, logger, summary: str | None) -> None:
     live node then fails to publish to ``/rosout`` ("Failed to publish log message to
     rosout: publisher's context is invalid"): the summary comes once the node is
     destroyed, and a teardown ended at its bound goes without it."""
-    if node is not None and RECEIVED:
-        await_shutdown(node.context, SIGNAL_SHUTDOWN_TIMEOUT)
+    if node is not None:
+        ended_by_signal(node.context)  # a signal's shutdown waited for: nothing races it
     if summary and (node is None or node.context.ok()):
         logger.info(summary)
         summary = None
@@ -518,17 +518,20 @@ def signalled_before_start(logger) -> bool:
     return True
 
 
-def ended_by_signal() -> bool:
-    """In a node's ``except Exception`` after its run: whether the error is the end of a run
-    a signal stopped. rclpy's signal thread shuts the context down after triggering the
-    wait's guard conditions, so a take or the building of a node can fail with an RCLError
-    before the shutdown is through: such an error, with SIGINT or SIGTERM noted and the
-    context down (waited for, at most :data:`SIGNAL_SHUTDOWN_TIMEOUT` s), ends the run
-    like :class:`~rclpy.executors.ExternalShutdownException`; any other is raised. (Before
-    the signals were noted, a KeyboardInterrupt pending inside a pybind11 call came out as
+def ended_by_signal(context=None) -> bool:
+    """Whether SIGINT or SIGTERM was noted and ``context`` (the default one) is down: its
+    shutdown by rclpy's signal thread waited for, at most :data:`SIGNAL_SHUTDOWN_TIMEOUT` s
+    (no wait without a signal). :func:`teardown` waits so; in a node's ``except Exception``
+    after its run it says whether the error is the end of a run a signal stopped. rclpy's
+    signal thread shuts the context down after triggering the wait's guard conditions, so
+    a take or the building of a node can fail with an RCLError before the shutdown is
+    through: such an error ends the run like
+    :class:`~rclpy.executors.ExternalShutdownException`; any other is raised. (Before the
+    signals were noted, a KeyboardInterrupt pending inside a pybind11 call came out as
     "RuntimeError: Unable to convert call argument" from a take: a simulator at SIGINT,
     2026-12-23.)"""
-    return bool(RECEIVED) and await_shutdown(rclpy.get_default_context(), SIGNAL_SHUTDOWN_TIMEOUT)
+    return bool(RECEIVED) and await_shutdown(rclpy.get_default_context() if context is None else context,
+                                             SIGNAL_SHUTDOWN_TIMEOUT)
 
 
 def try_shutdown() -> None:
