@@ -21,7 +21,8 @@
    **Floor**: a ping-pong at 1 kHz between two processes, with the graph's own
    message types, QoS and Fast DDS profile (``config/fastdds.xml``; ``ActuatorState``
    out, ``ValveCommand`` back): rate,
-   losses and round-trip p50/p99/max; twice: bare rclpy (a timer and
+   losses and round-trip p50/p99/max, from the publish to the reply's reception by the
+   middleware (``received_timestamp``, where the driver side's command latency ends); twice: bare rclpy (a timer and
    ``rclpy.spin``, what rclpy does out of the box) and tuned the way the loop's
    nodes run (absolute deadlines and a spin to each,
    :class:`~hosm_ros.nodes.spinning.HotSubscriptions`, frozen GC, ``SCHED_FIFO``).
@@ -313,7 +314,8 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
     garbage collector frozen, ``SCHED_FIFO`` at the loop's priority where
     permitted; the pong with the controller's keep-last-1 state subscription):
     the best this stack does here, with no control law and no plant.
-    Both use the graph's QoS profiles (``qos.STATE``, ``qos.COMMAND``).
+    Both use the graph's QoS profiles (``qos.STATE``, ``qos.COMMAND``). A round trip ends
+    at the reply's ``received_timestamp``, as the simulator's command latency does.
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -328,15 +330,17 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
     rclpy.init()
     node = rclpy.create_node("hosm_bench_ping")
     n = int(duration / PERIOD)
-    sent: dict[int, float] = {}
+    sent: dict[int, int] = {}  # ns of the system clock, as the middleware's reception stamps
     rtt: list[float] = []
     ticks: list[float] = []
     msg = ActuatorState()
 
-    def back(reply: ValveCommand) -> None:
+    def back(reply: ValveCommand, info) -> None:
+        # Up to the reply's reception by the middleware, where the driver side's latency
+        # figures end too (plant_simulator, hardware_driver), not this callback.
         t_sent = sent.pop(reply.sample, None)
         if t_sent is not None:
-            rtt.append(time.perf_counter() - t_sent)
+            rtt.append(((info["received_timestamp"] or time.time_ns()) - t_sent) * 1e-9)
 
     def tick() -> None:
         k = len(ticks)
@@ -344,7 +348,7 @@ def ping_pong(duration: float, tuned: bool = False) -> dict:
             return
         msg.sample = k
         ticks.append(time.perf_counter())
-        sent[k] = ticks[-1]
+        sent[k] = time.time_ns()
         pub.publish(msg)
 
     pub = node.create_publisher(ActuatorState, "bench/state", qos.STATE)

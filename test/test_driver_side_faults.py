@@ -246,9 +246,16 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # The kill's trip is the last one before the restart (an earlier one is a stall of the
     # loop's, its silence the stall's: 56 ms once, 2026-12-24); its reports, from then to
     # the restart, give its silence.
-    silence = float(_values(tripped[-1])['last_trip_silence_ms']) * 1e-3
-    print(f'safe state {silence * 1e3:.3f} ms after the last command (bound {SIM_SAFE_BOUND * 1e3:g} ms)')
-    assert COMMAND_TIMEOUT < silence <= SIM_SAFE_BOUND
+    # The bound is on the driver's live time: a stall of its own within the silence holds the
+    # command (issue 12's rule; the watchdog reports the part of the silence that was its
+    # stalls). Once, the kill came just before the kernel's once-a-second real-time stop of
+    # the simulator: 70.2 ms of silence, 65.1 of them its own stalls (2026-12-24).
+    values = _values(tripped[-1])
+    silence = float(values['last_trip_silence_ms']) * 1e-3
+    live = silence - float(values['last_trip_stalled_ms']) * 1e-3
+    print(f'safe state {silence * 1e3:.3f} ms after the last command, {live * 1e3:.3f} ms of it live '
+          f'(bound {SIM_SAFE_BOUND * 1e3:g} ms)')
+    assert COMMAND_TIMEOUT < live <= SIM_SAFE_BOUND
     # never early, at any trip (the summary rounds to 0.01 ms; the watchdog trips strictly after)
     assert s['silence_ms']['min'] >= COMMAND_TIMEOUT * 1e3, s['text']
     # Cross-check on /plant/truth: the valves held the safe command from a few periods
@@ -269,16 +276,22 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # a stalled loop was followed by more of its commands, some of which the recorder, below
     # the loop's priority, may have lost: from that one, the valves did not stay at 0 V,
     # 2026-12-24, a run with 6 trips.) The valves are at 0 V from that command's sample plus
-    # the bound, until the first command the simulator applied from the new controller (its
-    # log; the recorder may get the new controller's messages seconds later, as a
-    # participant that outlived a kill -9 did here: 1.7 s after the simulator).
+    # the silence (within the bound of live time, above), until the first command the
+    # simulator applied from the new controller (its log; the recorder may get the new
+    # controller's messages seconds later, as a participant that outlived a kill -9 did
+    # here: 1.7 s after the simulator).
     killed_last = max(int(_values(st)['in_force_sample']) for st in tripped)
-    onset = killed_last + math.ceil(SIM_SAFE_BOUND / T) + 2  # + the command's own period and rounding
+    onset = killed_last + math.ceil(silence / T) + 2  # + the command's own period and rounding
     held = [k for k in after if onset <= k <= resumed]
     assert held and all(by_sample[k] == (0.0, 0.0) for k in held), 'the safe state did not hold'
-    # The restarted controller's law takes the valves back (its first answers are safe ones
-    # until its reference subscription has matched).
-    law_from = next(st.sample for st in data['/controller/status'] if st.sample >= first and st.fault == 0)
+    # The restarted controller's law takes the valves back: from the first of its law answers
+    # that ten more follow within 20 samples (its first answers are safe ones until its
+    # reference subscription has matched, and a stall may cut the first law answers short:
+    # once the loop stopped for 0.34 s as the new controller joined, and its state stream
+    # resumed 245 samples on, 2026-12-24).
+    law = [st.sample for st in data['/controller/status'] if st.sample >= first and st.fault == 0]
+    law_from = next((k for i, k in enumerate(law) if i + 10 < len(law) and law[i + 10] - k <= 20), None)
+    assert law_from is not None, f'no run of law answers after the restart: {law[:50]}'
     assert any(by_sample.get(k, (0.0, 0.0)) != (0.0, 0.0) for k in range(law_from + 1, law_from + 100)), \
         'the restarted controller did not take the valves back'
     # The restart: the simulator left the safe state and says so on /diagnostics. (It may

@@ -568,6 +568,43 @@ def test_simulator_waits_for_the_named_subscriptions(graph):
         sim.destroy_node()
 
 
+def test_simulator_stamps_a_command_at_its_reception(graph):
+    """In real time a command applies from its reception by the middleware
+    (``received_timestamp``), not from the simulator's callback, which its loop may run
+    later. rclpy hands the message info only to a callback whose signature binds two
+    arguments and not one: with ``info=None`` it did not, and the plant got each command
+    at the callback's time."""
+    from types import SimpleNamespace
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    from hosm_ros import qos
+    from hosm_ros.nodes.plant_simulator import PlantSimulator
+    from hosm_ros_msgs.msg import ValveCommand
+
+    sim = PlantSimulator(namespace=_unique("sim"), parameter_overrides=[Parameter("timing", value="realtime")])
+    received = []
+    sim._timed = SimpleNamespace(receive=lambda stamp, *_: received.append(stamp))  # what TimedPlant is told
+    sim._published = 5
+    executor = SingleThreadedExecutor()
+    executor.add_node(sim)
+    pub = graph.create_publisher(ValveCommand, sim.command_sub.topic_name, qos.COMMAND)
+    try:
+        deadline = time.monotonic() + GRAPH_TIMEOUT
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sent = time.time_ns()
+        pub.publish(ValveCommand(sample=3, u_p=1.0, u_n=-1.0))
+        time.sleep(0.3)  # the loop busy elsewhere
+        executor.spin_once(timeout_sec=GRAPH_TIMEOUT)
+        assert len(received) == 1
+        assert sent <= received[0] < sent + 200_000_000  # the reception, not the callback 0.3 s later
+    finally:
+        graph.destroy_publisher(pub)
+        executor.remove_node(sim)
+        sim.destroy_node()
+
+
 def test_config_files_resolve():
     assert config_file("hosm.yaml").is_file()
     assert config_file("gains_default.csv").is_file()

@@ -18,17 +18,21 @@ The state published at t_{k+1} needs all the substeps of period k, and the last
 one's input is known only at t_{k+1} - h. Integrated then, in one go, the state
 went out 0.1-0.4 ms after its instant (the integration takes about 0.13 ms of
 Python), and that delay was the loop's. Instead :class:`TimedPlant` integrates
-each period as soon as the previous state is out, with the inputs that the
-commands known so far give (the command in force; the safe command from the
-watchdog's deadline on), and keeps the state at each boundary. A command that
-arrives changes the inputs from its boundary on: only the substeps from there
-are integrated again, at once. At t_{k+1} the state is normally ready.
+each period ahead, with the inputs that the commands known so far give (the
+command in force; the safe command from the watchdog's deadline on), and keeps
+the state at each boundary. A command that arrives changes the inputs from its
+boundary on: only the substeps from there are integrated (again), at once. At
+t_{k+1} the state is normally ready. ``plant_simulator`` calls :meth:`integrate`
+once the command answering the state at t_k is in (its :meth:`receive` has
+integrated the period already), or half a period after t_k without one: a
+period integrated as soon as the state was out kept the loop's CPU busy when the
+command came, and its reception waited (``plant_simulator.INTEGRATE_AFTER``).
 
 What the plant gets is the same as integrating boundary after boundary with the
 rule above (``test/test_timed_plant.py`` compares the two bit for bit); only
 when it is computed changes. A command taken after a boundary it arrived before
-was committed (a reception stamp older than the last drain, possible only with a
-second publisher) applies from the next boundary.
+was committed (its middleware reception stamp older than the last drain: one
+received just before a boundary, taken after it) applies from the next boundary.
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ class TimedPlant:
     end; before commands are passed; before a period is ended), :meth:`receive` for each
     command as it is taken (in arrival order), then at each t_k :meth:`end_period`
     (every command received by then passed) for the plant at t_k, publish it, then
-    :meth:`integrate` to compute the next period ahead.
+    :meth:`integrate` to compute the next period ahead (at once, or after the answer).
     """
 
     def __init__(self, params: PlantParams, t0_ns: int, watchdog: CommandWatchdog, u_max: float,

@@ -26,11 +26,13 @@ Timing (parameter ``timing``)
         Wall clock: sample k at t_k = t_0 + k T (t_0 on the T grid of the system
         clock), absolute deadlines so that late wake-ups do not accumulate. Each
         period is integrated in ``substeps`` RK4 steps, and a command applies from
-        the first substep that starts at or after its arrival (``received_timestamp``):
-        typically 0.4-0.6 ms after the state it answers, as on a bench. (Each
-        period is integrated ahead, as soon as the state before it is out, and
-        again from where a command lands, so that a state goes out at its instant:
-        :mod:`hosm_ros.drivers.timed_plant`.) The last command is held otherwise,
+        the first substep that starts at or after its arrival (the middleware's
+        ``received_timestamp``): typically 0.25-0.45 ms after the state it answers,
+        as on a bench. (Each period is integrated ahead, once the command answering
+        the state before it is in, or :data:`INTEGRATE_AFTER` periods after that
+        state without one, and again from where a later command lands, so that a
+        state goes out at its instant and the loop's CPU is free when a command
+        comes: :mod:`hosm_ros.drivers.timed_plant`.) The last command is held otherwise,
         for at most ``command_timeout`` from its arrival: from the first substep
         that starts later, the plant gets the safe command (0 V), counted with the
         silence before it (the watchdog of ``hardware_driver``), until a valid
@@ -115,6 +117,14 @@ GRAPH_POLL = 0.05  # s, how often the start-up wait looks at the graph
 ACK_TIMEOUT = 2.0  # s, at the end: wait this long for subscribers to acknowledge
 LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
 MAX_LAG_PERIODS = 3  # realtime: a sample due longer ago than this many periods is skipped
+# realtime: the period after a state is integrated once the command answering it is in (the
+# command's receive integrates it), or this many periods after the state's instant without one.
+# Integrated at once instead, the loop held its CPU (about 0.2 ms) while the command came, and
+# the command's reception waited for a CPU: 46-73 us at p50 and 131-167 at p99 after the
+# controller's publish returned, against 3-6 and 40-67 deferred, and the state-to-command
+# latency p99 0.48-0.63 ms against 0.38-0.55 (6 alternating pairs of hand-run bring-ups with
+# time stamps added, 2026-12-24 at 52852c4 with the reception stamp below; docs/realtime.md).
+INTEGRATE_AFTER = 0.5
 PRESET = -1  # value of a preset-dependent plant parameter: the plant preset's (PLANT_PRESETS)
 
 _D = PlantParams()
@@ -310,7 +320,7 @@ class PlantSimulator(Node):
         self._loop_log.warn(key, text)
 
     # -- callbacks -------------------------------------------------------------------
-    def _on_command(self, msg: ValveCommand, info=None) -> None:
+    def _on_command(self, msg: ValveCommand, info) -> None:
         u_max = self.values["u_max"]
         if not command_valid(msg.u_p, msg.u_n, u_max):
             self.counts["rejected"] += 1
@@ -327,7 +337,11 @@ class PlantSimulator(Node):
                 self.counts["ignored"] += 1
             return
         now = time.time_ns()
-        received = (info or {}).get("received_timestamp") or now
+        # The middleware's reception stamp, not this callback's time (the loop may have been busy).
+        # rclpy passes the message info only to a callback that one argument does not bind: the
+        # setter of Subscription.callback tries bind(msg) first (rclpy/subscription.py), so an
+        # `info=None` default made this a message-only callback (before 2026-12-24).
+        received = info["received_timestamp"] or now
         self.watchdog.alive(now, self._due)  # a stall of the loop, known before the boundaries in it are committed
         self._timed.receive(received, msg.sample, msg.u_p, msg.u_n, self._published)
 
@@ -505,8 +519,9 @@ class PlantSimulator(Node):
     def _run_realtime(self, executor) -> None:
         T = self.period_ns
         t0 = (time.time_ns() // T + 1) * T  # on the T grid of the system clock, as the reference
-        # Integrated ahead: each period as soon as its first state is out, again from where a
-        # command lands (hosm_ros.drivers.timed_plant), so that state k is ready at t_k.
+        # Integrated ahead: each period once the command answering its first state is in (or
+        # INTEGRATE_AFTER), again from where a later command lands (hosm_ros.drivers.timed_plant),
+        # so that state k is ready at t_k.
         timed = self._timed = TimedPlant(self.params, t0, self.watchdog, self.values["u_max"],
                                          on_trip=self._on_trip, on_command=self._on_taken)
         self._wall_start = start = time.monotonic()
@@ -515,6 +530,7 @@ class PlantSimulator(Node):
         # taken (those up to t_k - h), the period ended and the state measured, spin to t_k
         # and publish (see spinning.SPIN_TIME).
         spin = round(self.values["spin_time"] * 1e9)
+        integrate_after = round(INTEGRATE_AFTER * T)
         k = 0
         while True:
             t_k = t0 + k * T
@@ -544,6 +560,12 @@ class PlantSimulator(Node):
                 self._lateness.append((self._publish(plant, k, t_k, spin_until_ns=t_k) - t_k) * 1e-9)
             k += 1
             self._steps = k
+            # Wait for the answer with the CPU free (its receive integrates the period), then
+            # integrate ahead what is not yet: no answer, or one that applies later (delay).
+            self._due = t_k + integrate_after
+            while timed.in_force < k - 1 and (left := self._due - time.time_ns()) > 0:
+                self._wait(left, serve=False)
+            self.watchdog.alive(time.time_ns(), self._due)
             timed.integrate()
             self._hot.serve()  # the executor's turn, when the next state is furthest away
             self._progress(k, start, last)

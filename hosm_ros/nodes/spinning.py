@@ -62,8 +62,9 @@ FULL_TURN_PERIOD = 2.0  # s, wall: an executor turn at least this often, whateve
 # timed wait returns 50-100 us late.
 SPIN_TIME = 150e-6
 FOREVER = -1  # rcl_wait timeout: block until something is ready
-# s: how long, after a signal, HotSubscriptions.destroy and run_node wait for rclpy's signal
-# thread to shut the context down (it does so right after triggering the guard conditions)
+# s: how long, after a signal, HotSubscriptions.destroy and ended_by_signal (run_node, teardown)
+# wait for rclpy's signal thread to shut the context down (it does so right after triggering the
+# guard conditions)
 SIGNAL_SHUTDOWN_TIMEOUT = 1.0
 # s: how long a node's teardown (destroying the node, rclpy's shutdown) may take before
 # the process is ended (bounded_teardown); about 0.1 s normally, 1 s on a busy machine
