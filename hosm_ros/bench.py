@@ -34,7 +34,8 @@
    0, 1, ...; each bag's loop health and tracking side by side, and each real-time
    run's figures against the tuned floor of this run (points of answered-in-period
    below it, p99 as a multiple of its p99), with the share of the CPU the host stole
-   during it. One run's max error is one sample's and the sensor noise decides it
+   during it and the reference node's CPU share, the gauge of the host's speed in it
+   (:func:`against_floor`). One run's max error is one sample's and the sensor noise decides it
    as much as the loop: the real-time runs' mean is compared with the lock-step
    mean over ``--seeds`` noise seeds, run off-line (``hosm-sim --seeds``, which the
    lock-step graph equals bit for bit).
@@ -580,10 +581,19 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def against_floor(rows: dict, loads: dict, floor: dict) -> str:
-    """The real-time runs' figures against the tuned floor of the same ``make bench``: a table."""
+    """The real-time runs' figures against the tuned floor of the same ``make bench``: a table.
+
+    Its ``ref CPU`` column is the reference node's mean CPU share in the run: a fixed work per
+    period, so a coarse gauge of the host's speed meanwhile. This VM's vCPUs run at about half
+    their speed at times without any of it showing as stolen time (a fixed Python loop at
+    9-10 or 17-20 M iterations/s from one half-second sample to the next, 2026-12-24), and a
+    run in a slow spell has its compute times doubled and its p99 up to about 2.8 x a fast
+    run's: the reference at 12-13 % in a fast bench's good runs, 15-23 % in slow benches'
+    (docs/realtime.md, "The host's slow spells").
+    """
     head = (f"real time against the tuned floor of this run (answered within 1 ms "
             f"{100 * floor['answered_within_period']:.2f} %, round trip p99 {floor['rtt_p99_ms']:.3f} ms):\n"
-            f"  {'run':<12}{'stolen':>8}{'in period':>11}{'- floor':>9}{'p99 ms':>9}{'/ floor':>9}"
+            f"  {'run':<12}{'stolen':>8}{'ref CPU':>9}{'in period':>11}{'- floor':>9}{'p99 ms':>9}{'/ floor':>9}"
             f"{'trips':>7}{'stalls':>8}{'max err mm':>12}")
     lines = [head]
     for name, row in rows.items():
@@ -593,8 +603,11 @@ def against_floor(rows: dict, loads: dict, floor: dict) -> str:
         in_period = health.driver_answered_in_period
         p99 = row["latency_ms"][1] if row["latency_ms"] else float("nan")
         stolen = f"{100 * share['steal']:.0f} %" if share else "n/a"
+        ref = health.cpu_percent.get("reference")
+        ref_cpu = "n/a" if ref is None else f"{ref:.1f} %"
+        answered = "n/a" if in_period is None else f"{100 * in_period:.2f} %"
         points = "n/a" if in_period is None else f"{100 * (in_period - floor['answered_within_period']):+.2f}"
-        lines.append(f"  {name:<12}{stolen:>8}{'n/a' if in_period is None else f'{100 * in_period:.2f} %':>11}"
+        lines.append(f"  {name:<12}{stolen:>8}{ref_cpu:>9}{answered:>11}"
                      f"{points:>9}{p99:>9.3f}{p99 / floor['rtt_p99_ms']:>9.2f}{health.driver_watchdog_trips!s:>7}"
                      f"{row['own_stalls']!s:>8}{row['analysis'].metrics.max_error_m * 1e3:>12.3f}")
     return "\n".join(lines)

@@ -249,13 +249,16 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # The bound is on the driver's live time: a stall of its own within the silence holds the
     # command (issue 12's rule; the watchdog reports the part of the silence that was its
     # stalls). Once, the kill came just before the kernel's once-a-second real-time stop of
-    # the simulator: 70.2 ms of silence, 65.1 of them its own stalls (2026-12-24).
+    # the simulator: 70.2 ms of silence, 65.1 of them its own stalls (2026-12-24). Then only
+    # the simulator's own count says how long it stood still, and the valves' 0 V below is
+    # checked from its reported silence on, not timed independently against the bound.
     values = _values(tripped[-1])
     silence = float(values['last_trip_silence_ms']) * 1e-3
-    live = silence - float(values['last_trip_stalled_ms']) * 1e-3
-    print(f'safe state {silence * 1e3:.3f} ms after the last command, {live * 1e3:.3f} ms of it live '
-          f'(bound {SIM_SAFE_BOUND * 1e3:g} ms)')
-    assert COMMAND_TIMEOUT < live <= SIM_SAFE_BOUND
+    stalled = float(values['last_trip_stalled_ms']) * 1e-3
+    print(f'safe state {silence * 1e3:.3f} ms after the last command, {stalled * 1e3:.3f} ms of it the '
+          f'simulator\'s own stalls (bound {SIM_SAFE_BOUND * 1e3:g} ms of live time)')
+    assert COMMAND_TIMEOUT < silence - stalled <= SIM_SAFE_BOUND
+    timed_against_bound = stalled == 0.0
     # never early, at any trip (the summary rounds to 0.01 ms; the watchdog trips strictly after)
     assert s['silence_ms']['min'] >= COMMAND_TIMEOUT * 1e3, s['text']
     # Cross-check on /plant/truth: the valves held the safe command from a few periods
@@ -276,12 +279,13 @@ def test_killed_controller_gives_the_safe_state_and_a_restart_takes_over(tmp_pat
     # a stalled loop was followed by more of its commands, some of which the recorder, below
     # the loop's priority, may have lost: from that one, the valves did not stay at 0 V,
     # 2026-12-24, a run with 6 trips.) The valves are at 0 V from that command's sample plus
-    # the silence (within the bound of live time, above), until the first command the
-    # simulator applied from the new controller (its log; the recorder may get the new
-    # controller's messages seconds later, as a participant that outlived a kill -9 did
-    # here: 1.7 s after the simulator).
+    # the bound (the simulator stalled in the silence: its reported silence), until the first
+    # command the simulator applied from the new controller (its log; the recorder may get
+    # the new controller's messages seconds later, as a participant that outlived a kill -9
+    # did here: 1.7 s after the simulator).
     killed_last = max(int(_values(st)['in_force_sample']) for st in tripped)
-    onset = killed_last + math.ceil(silence / T) + 2  # + the command's own period and rounding
+    # + the command's own period and rounding
+    onset = killed_last + math.ceil((SIM_SAFE_BOUND if timed_against_bound else silence) / T) + 2
     held = [k for k in after if onset <= k <= resumed]
     assert held and all(by_sample[k] == (0.0, 0.0) for k in held), 'the safe state did not hold'
     # The restarted controller's law takes the valves back: from the first of its law answers

@@ -596,7 +596,9 @@ def test_simulator_stamps_a_command_at_its_reception(graph):
         sent = time.time_ns()
         pub.publish(ValveCommand(sample=3, u_p=1.0, u_n=-1.0))
         time.sleep(0.3)  # the loop busy elsewhere
-        executor.spin_once(timeout_sec=GRAPH_TIMEOUT)
+        deadline = time.monotonic() + GRAPH_TIMEOUT
+        while not received and time.monotonic() < deadline:  # (a due timer may run first)
+            executor.spin_once(timeout_sec=1.0)
         assert len(received) == 1
         assert sent <= received[0] < sent + 200_000_000  # the reception, not the callback 0.3 s later
     finally:

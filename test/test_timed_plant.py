@@ -266,3 +266,33 @@ def test_after_a_board_silence_the_next_state_is_owed_an_answer():
     wd.hold()
     wd.resume(60 * ms)
     assert wd.deadline() is None
+
+
+def test_a_command_taken_after_its_boundary_was_committed_applies_from_the_next():
+    """A command stamped (by the middleware, on reception) before a boundary that was
+    committed before it was taken, received just before a period's last boundary and
+    taken after the period's end, applies from the first boundary not committed, the next
+    period's first: the plant is the one a command stamped there gives. Taken in time, the
+    same stamp applies from the last boundary of its own period."""
+    params = replace(PlantParams(), noise=False, delay=0)
+    T_NS = round(params.sampling_period * 1e9)
+    t_2 = T0_NS + 2 * T_NS
+    before_last_boundary = t_2 - T_NS // params.substeps - 1
+
+    def run(stamp, taken_late):
+        tp = TimedPlant(params, T0_NS, CommandWatchdog(5 * T_NS, STALL_PERIODS * T_NS), U_MAX)
+        tp.receive(T0_NS + T_NS // 2, 0, 2.0, -2.0, 0)  # sample 0's answer, in period 0
+        tp.end_period()
+        tp.integrate()
+        if not taken_late:
+            tp.receive(stamp, 1, 5.0, -5.0, 1)
+        x_2 = tp.end_period().x
+        if taken_late:
+            tp.receive(stamp, 1, 5.0, -5.0, 2)
+        tp.integrate()
+        return x_2, tp.end_period().x
+
+    late = run(before_last_boundary, taken_late=True)
+    assert late == run(t_2, taken_late=True)
+    in_time = run(before_last_boundary, taken_late=False)
+    assert in_time[0] != late[0] and in_time[1] != late[1]

@@ -17,7 +17,7 @@ this module is that contract in code, ROS-free, so the two cannot drift apart:
 * :class:`CommandWatchdog`: no command for more than ``timeout`` -> the safe
   command, counted, with the silence before each trip kept; the safe state ends
   with the next applied command. Clock-agnostic (ns of whatever clock the caller
-  uses: the simulator compares kernel reception stamps on the system clock with
+  uses: the simulator compares middleware reception stamps on the system clock with
   its substep instants, the driver monotonic time).
 
 The watchdog counts only a silence the controller caused. The controller can

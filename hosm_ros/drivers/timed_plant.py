@@ -23,8 +23,9 @@ command in force; the safe command from the watchdog's deadline on), and keeps
 the state at each boundary. A command that arrives changes the inputs from its
 boundary on: only the substeps from there are integrated (again), at once. At
 t_{k+1} the state is normally ready. ``plant_simulator`` calls :meth:`integrate`
-once the command answering the state at t_k is in (its :meth:`receive` has
-integrated the period already), or half a period after t_k without one: a
+once the command answering the state at t_k has come (its :meth:`receive` has
+integrated the period already, unless a transport delay applies it in the next
+one), or half a period after t_k without one: a
 period integrated as soon as the state was out kept the loop's CPU busy when the
 command came, and its reception waited (``plant_simulator.INTEGRATE_AFTER``).
 

@@ -29,7 +29,7 @@ Timing (parameter ``timing``)
         the first substep that starts at or after its arrival (the middleware's
         ``received_timestamp``): typically 0.25-0.45 ms after the state it answers,
         as on a bench. (Each period is integrated ahead, once the command answering
-        the state before it is in, or :data:`INTEGRATE_AFTER` periods after that
+        the state before it has come, or :data:`INTEGRATE_AFTER` periods after that
         state without one, and again from where a later command lands, so that a
         state goes out at its instant and the loop's CPU is free when a command
         comes: :mod:`hosm_ros.drivers.timed_plant`.) The last command is held otherwise,
@@ -117,13 +117,14 @@ GRAPH_POLL = 0.05  # s, how often the start-up wait looks at the graph
 ACK_TIMEOUT = 2.0  # s, at the end: wait this long for subscribers to acknowledge
 LOG_PERIOD = 1.0  # s, throttle of the 1 kHz loop's warnings
 MAX_LAG_PERIODS = 3  # realtime: a sample due longer ago than this many periods is skipped
-# realtime: the period after a state is integrated once the command answering it is in (the
-# command's receive integrates it), or this many periods after the state's instant without one.
+# realtime: the period after a state is integrated once the command answering it has come (its
+# receive integrates it, or, with a transport delay such as the bench preset's one period, it
+# applies in the next period), or this many periods after the state's instant without one.
 # Integrated at once instead, the loop held its CPU (about 0.2 ms) while the command came, and
 # the command's reception waited for a CPU: 46-73 us at p50 and 131-167 at p99 after the
-# controller's publish returned, against 3-6 and 40-67 deferred, and the state-to-command
-# latency p99 0.48-0.63 ms against 0.38-0.55 (6 alternating pairs of hand-run bring-ups with
-# time stamps added, 2026-12-24 at 52852c4 with the reception stamp below; docs/realtime.md).
+# controller's publish returned, against 3-6 and 40-67 deferred (hand-run bring-ups with time
+# stamps added, 2026-12-24 at 52852c4 with the reception stamp below). Latency p50 and p99 of
+# alternating pairs, at once against deferred: docs/realtime.md, "The command's arrival".
 INTEGRATE_AFTER = 0.5
 PRESET = -1  # value of a preset-dependent plant parameter: the plant preset's (PLANT_PRESETS)
 
@@ -281,6 +282,7 @@ class PlantSimulator(Node):
         # Real time: the plant, integrated ahead of the commands (built when the loop starts).
         self._timed: TimedPlant | None = None
         self._published = -1  # last sample published
+        self._answered = -1  # real time: newest sample answered by a command taken (valid, not ahead)
         self._due = 0  # ns, real time: when the loop is due at its next check point (its schedule)
         self._skipped: list[int] = []  # samples skipped (not published), ascending
         self._u = SAFE_COMMAND  # V, what the plant gets (lock-step; real time: self._timed.u)
@@ -343,6 +345,7 @@ class PlantSimulator(Node):
         # `info=None` default made this a message-only callback (before 2026-12-24).
         received = info["received_timestamp"] or now
         self.watchdog.alive(now, self._due)  # a stall of the loop, known before the boundaries in it are committed
+        self._answered = max(self._answered, msg.sample)  # ends the loop's wait for the answer
         self._timed.receive(received, msg.sample, msg.u_p, msg.u_n, self._published)
 
     def _wait(self, timeout_ns: float, serve: bool = True) -> None:
@@ -563,11 +566,11 @@ class PlantSimulator(Node):
             # Wait for the answer with the CPU free (its receive integrates the period), then
             # integrate ahead what is not yet: no answer, or one that applies later (delay).
             self._due = t_k + integrate_after
-            while timed.in_force < k - 1 and (left := self._due - time.time_ns()) > 0:
+            while self._answered < k - 1 and (left := self._due - time.time_ns()) > 0:
                 self._wait(left, serve=False)
             self.watchdog.alive(time.time_ns(), self._due)
             timed.integrate()
-            self._hot.serve()  # the executor's turn, when the next state is furthest away
+            self._hot.serve()  # the executor's turn, the answer in: the next state 0.4 ms away or more
             self._progress(k, start, last)
 
     # -- diagnostics -------------------------------------------------------------------
