@@ -105,4 +105,3 @@ def test_graph_runs_and_tracks_beside_busy_processes(tmp_path, ros_env):
             pytest.skip(f"the simulator's process was stopped for {stalled.group(1)} ms in all (the host or the "
                         f"kernel's real-time limit, not the busy processes): " + figures)
     assert error < MAX_ERROR, text
-
